@@ -1,0 +1,30 @@
+# The two commands of the README: `make sim` (the main job) and `make test` (the whole suite).
+# Each bootstraps its own virtual environment in .venv on first use.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: sim test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+sim: $(STAMP)
+	$(BIN)/companion sim --lockstep --scenario hover
+
+lint: $(STAMP)
+	$(BIN)/ruff check companion tests bench
+	$(BIN)/ruff format --check companion tests bench
+	$(BIN)/mypy
+
+test: lint
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python -m bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

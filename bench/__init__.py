@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m bench [--only NAME ...] [--json FILE]``; figures carry units in their keys."""

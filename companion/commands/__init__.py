@@ -1,0 +1,1 @@
+"""Subcommands of the ``companion`` CLI, one module each (see :mod:`companion.cli`)."""

@@ -1,0 +1,90 @@
+"""``companion sim``: fly a scenario against the simulated vehicle and print the tracking figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from companion.config import load_config
+from companion.log import configure_logging
+from companion.metrics import FlightMetrics
+from companion.sim.lockstep import run_lockstep, scenario_config
+from companion.sim.scenarios import available_scenarios, load_scenario
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``sim`` subcommand."""
+    p = sub.add_parser(
+        "sim",
+        parents=[common],
+        help="fly a scenario in simulation and print the figures",
+        description="Fly a benchmark scenario (configs/scenarios/) and print hover std, tracking and "
+        "cross-track errors. --lockstep steps the pure core on a simulated clock, faster than real time.",
+    )
+    p.add_argument(
+        "--lockstep", action="store_true", help="batch simulation on a simulated clock (no sockets)"
+    )
+    p.add_argument(
+        "--scenario",
+        default="hover",
+        help=f"scenario name or file (known: {', '.join(available_scenarios())})",
+    )
+    p.add_argument("--law", choices=["full_order", "paper"], help="control law (default: from the config)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as one JSON object")
+    p.set_defaults(run=run)
+
+
+def _mm(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x * 1000:.1f} mm"
+
+
+def format_metrics(m: FlightMetrics) -> str:
+    """Return the human-readable summary of a run's figures."""
+    status = "completed" if m.completed else f"DIVERGED at t = {m.extra.get('diverged_at_s', math.nan):.2f} s"
+    sx, sy, sz = m.hover_std_xyz_m
+    lines = [
+        f"scenario {m.scenario} (law {m.law}): {status}, {m.duration_s:.1f} s flown",
+        f"  hover std    {_mm(m.hover_std_m)} (x {_mm(sx)}, y {_mm(sy)}, z {_mm(sz)})",
+        f"  tracking     RMS {_mm(m.track_rms_m)}, max {_mm(m.track_max_m)}",
+        f"  cross-track  RMS {_mm(m.crosstrack_rms_m)}, max {_mm(m.crosstrack_max_m)}",
+    ]
+    for key, value in m.extra.items():
+        if key.startswith("step_") and key.endswith("overshoot_pct"):
+            axis = key.split("_")[1]
+            final = m.extra.get(f"step_{axis}_final_error_m", math.nan)
+            settle = m.extra.get(f"step_{axis}_settling_time_s", math.nan)
+            lines.append(
+                f"  step {axis}       overshoot {value:.1f} %, final error {_mm(final)}, "
+                f"2 % settling {settle:.2f} s"
+            )
+    if "realtime_factor" in m.extra:
+        lines.append(f"  speed        {m.extra['realtime_factor']:.0f}x real time")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the simulation; exit 0 when the flight completed, 1 when it diverged."""
+    overrides = list(args.overrides)
+    if args.law:
+        overrides.append(f"control.law={args.law}")
+    base = load_config(args.config, overrides)  # validates the user's file and --set before anything runs
+    configure_logging(base.logging)
+    if not args.lockstep:
+        print(
+            "companion sim: the real-time simulation (daemon + simulated vehicle over UDP) is not built yet; "
+            "run with --lockstep",
+            file=sys.stderr,
+        )
+        return 2
+    scenario = load_scenario(args.scenario)
+    config = scenario_config(scenario, args.config, overrides)
+    result = run_lockstep(scenario, config, seed=args.seed)
+    print(format_metrics(result.metrics))
+    if args.json:
+        args.json.write_text(json.dumps(result.metrics.as_json(), indent=2) + "\n", encoding="utf-8")
+    return 0 if result.metrics.completed else 1

@@ -1,0 +1,322 @@
+"""Configuration: YAML loaded once into frozen, strictly validated structs.
+
+Every key has its default here (the one place defaults live); ``configs/default.yaml`` documents every key
+and is tested to equal these defaults. Unknown keys, wrong types, out-of-range and non-finite values are
+refused with a :class:`~companion.errors.ConfigError` naming the full key path and the bad value, e.g.
+``control.paper.k[0]: expected float > 0.0, got -1``. ``--set key.path=value`` overrides a key (the value is
+parsed as YAML, so ``--set control.paper.k=[2,2,2]`` works).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+import yaml
+
+from companion.control.command import Limits
+from companion.control.full_order import FullOrderGains
+from companion.control.paper import PaperGains
+from companion.control.thrust import HoverThrustEstimator, ThrustMap
+from companion.dynamics import STANDARD_GRAVITY_M_S2, AttitudeResponse, PlantParams
+from companion.errors import ConfigError
+
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
+Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Vec3 = tuple[float, float, float]
+Axes3 = tuple[Positive, Positive, Positive]
+
+
+class Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Base of every config section: immutable, unknown keys refused."""
+
+
+# --- vehicle -----------------------------------------------------------------------------------------
+
+
+class AttitudeConfig(Section, frozen=True):
+    """The autopilot's attitude loop as eq. 2 sees it (per axis roll, pitch, yaw)."""
+
+    time_constant_s: Axes3 = (0.17, 0.17, 0.17)
+    damping: Axes3 = (0.35, 0.35, 0.35)
+    delay_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.0
+
+    def response(self) -> AttitudeResponse:
+        """Return the core's attitude-loop model."""
+        return AttitudeResponse(self.time_constant_s, self.damping, self.delay_s)
+
+
+class VehicleConfig(Section, frozen=True):
+    """The vehicle model (eq. 1-2) the controller and estimator use."""
+
+    mass_kg: Positive = 0.4
+    hover_thrust: Annotated[float, msgspec.Meta(gt=0.05, lt=0.95)] = 0.5
+    drag_n_per_m_s: NonNegative = 0.0
+    gravity_m_s2: Positive = STANDARD_GRAVITY_M_S2
+    attitude: AttitudeConfig = AttitudeConfig()
+
+    def plant_params(self) -> PlantParams:
+        """Return the core's plant parameters for this vehicle."""
+        return PlantParams(
+            mass_kg=self.mass_kg,
+            gravity_m_s2=self.gravity_m_s2,
+            drag_n_per_m_s=self.drag_n_per_m_s,
+            attitude=self.attitude.response(),
+        )
+
+
+# --- control -----------------------------------------------------------------------------------------
+
+
+class PaperLawConfig(Section, frozen=True):
+    """Gains of the paper's law (eq. 3-4), 1/s per axis x, y, z."""
+
+    k: Axes3 = (4.0, 4.0, 4.0)
+    alpha: Axes3 = (4.0, 4.0, 4.0)
+
+    def gains(self) -> PaperGains:
+        """Return the core's paper-law gains."""
+        return PaperGains(k=self.k, alpha=self.alpha)
+
+
+class FullOrderConfig(Section, frozen=True):
+    """Poles and clips of the full-order law."""
+
+    horizontal_poles_rad_s: tuple[Positive, Positive, Positive, Positive] = (6.0, 6.0, 6.0, 6.0)
+    vertical_poles_rad_s: tuple[Positive, Positive] = (4.0, 4.0)
+    max_velocity_error_m_s: Positive = 1.0
+    braking_deceleration_m_s2: Positive = 1.0
+    max_acceleration_error_m_s2: Positive = 3.0
+    max_jerk_error_m_s3: Positive = 20.0
+    max_vertical_velocity_error_m_s: Positive = 1.0
+    max_vertical_acceleration_error_m_s2: Positive = 3.0
+
+    def gains(self) -> FullOrderGains:
+        """Return the core's full-order gains."""
+        return FullOrderGains(**msgspec.structs.asdict(self))
+
+
+class LimitsConfig(Section, frozen=True):
+    """Hard limits on commands."""
+
+    max_tilt_deg: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 35.0
+    min_thrust: Fraction = 0.05
+    max_thrust: Fraction = 0.9
+
+    def __post_init__(self) -> None:
+        if self.min_thrust >= self.max_thrust:
+            raise ValueError(f"min_thrust must be < max_thrust, got {self.min_thrust} >= {self.max_thrust}")
+
+
+class HoverThrustConfig(Section, frozen=True):
+    """Online hover-thrust estimation (PX4-like)."""
+
+    enabled: bool = True
+    process_noise_per_s: NonNegative = 0.0036**2
+    accel_noise_m_s2: Positive = 0.5
+    gate_sigma: Positive = 3.0
+
+
+class ControlConfig(Section, frozen=True):
+    """Which law flies, how often, and within which limits."""
+
+    law: Literal["full_order", "paper"] = "full_order"
+    rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=500.0)] = 100.0
+    paper: PaperLawConfig = PaperLawConfig()
+    full_order: FullOrderConfig = FullOrderConfig()
+    limits: LimitsConfig = LimitsConfig()
+    hover_thrust_estimator: HoverThrustConfig = HoverThrustConfig()
+
+
+# --- logging -----------------------------------------------------------------------------------------
+
+
+class LoggingConfig(Section, frozen=True):
+    """Console/journal logging (the flight log is separate)."""
+
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    #: auto: readable console output on a TTY, JSON lines otherwise (journald).
+    format: Literal["auto", "console", "json"] = "auto"
+
+
+class Config(Section, frozen=True):
+    """The whole configuration of companion."""
+
+    vehicle: VehicleConfig = VehicleConfig()
+    control: ControlConfig = ControlConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+
+# --- composition helpers -------------------------------------------------------------------------------
+
+
+def thrust_map(config: Config, hover_thrust: float | None = None) -> ThrustMap:
+    """Return the thrust map of the configured vehicle (optionally with an estimated hover thrust)."""
+    v, lim = config.vehicle, config.control.limits
+    return ThrustMap(
+        hover_thrust=v.hover_thrust if hover_thrust is None else hover_thrust,
+        mass_kg=v.mass_kg,
+        gravity_m_s2=v.gravity_m_s2,
+        min_normalised=lim.min_thrust,
+        max_normalised=lim.max_thrust,
+    )
+
+
+def command_limits(config: Config) -> Limits:
+    """Return the control laws' limits: tilt in rad, thrust in N from the normalised bounds."""
+    tm = thrust_map(config)
+    return Limits(
+        max_tilt_rad=math.radians(config.control.limits.max_tilt_deg),
+        min_thrust_n=tm.min_thrust_n,
+        max_thrust_n=tm.max_thrust_n,
+    )
+
+
+def hover_thrust_estimator(config: Config) -> HoverThrustEstimator:
+    """Return the configured hover-thrust estimator."""
+    h = config.control.hover_thrust_estimator
+    return HoverThrustEstimator(
+        process_noise_per_s=h.process_noise_per_s,
+        accel_noise_m_s2=h.accel_noise_m_s2,
+        gate_sigma=h.gate_sigma,
+        gravity_m_s2=config.vehicle.gravity_m_s2,
+    )
+
+
+# --- loading -------------------------------------------------------------------------------------------
+
+S = TypeVar("S")
+
+_PATH_RE = re.compile(r"\.([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+
+
+def _split_path(msgspec_path: str) -> list[str | int]:
+    """Return the parts of a msgspec error path like ``$.a.b[0]``."""
+    return [
+        m.group(1) if m.group(1) is not None else int(m.group(2)) for m in _PATH_RE.finditer(msgspec_path)
+    ]
+
+
+def _format_path(parts: Sequence[str | int]) -> str:
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else p)
+    return out or "(top level)"
+
+
+def _lookup(data: Any, parts: Sequence[str | int]) -> tuple[bool, Any]:
+    for p in parts:
+        try:
+            data = data[p]
+        except (KeyError, IndexError, TypeError):
+            return False, None
+    return True, data
+
+
+def _non_finite(
+    data: Any, parts: tuple[str | int, ...] = ()
+) -> Iterator[tuple[tuple[str | int, ...], float]]:
+    if isinstance(data, float) and not math.isfinite(data):
+        yield parts, data
+    elif isinstance(data, dict):
+        for k, v in data.items():
+            yield from _non_finite(v, (*parts, str(k)))
+    elif isinstance(data, list | tuple):
+        for i, v in enumerate(data):
+            yield from _non_finite(v, (*parts, i))
+
+
+def decode(data: Any, type_: type[S], source: str = "config") -> S:
+    """Return ``data`` (parsed YAML) validated into ``type_``; raise ConfigError naming key path and value."""
+    if data is None:
+        data = {}
+    for where_bad, value in _non_finite(data):
+        raise ConfigError(f"{source}: {_format_path(where_bad)}: must be a finite number, got {value}")
+    try:
+        return msgspec.convert(data, type_)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        message, _, where = text.rpartition(" - at `")
+        if not message:
+            message, where = text, "$`"
+        parts: list[str | int] = _split_path(where.rstrip("`"))
+        unknown = re.match(r"Object contains unknown field `(.+)`", message)
+        if unknown:
+            parts = [*parts, unknown.group(1)]
+            raise ConfigError(f"{source}: {_format_path(parts)}: unknown key") from None
+        found, value = _lookup(data, parts)
+        got = ""
+        if found and not isinstance(value, dict | list):
+            # msgspec says "got `str`"; the value itself says more.
+            message = re.sub(r", got `[^`]+`$", "", message)
+            got = f", got {value!r}"
+        message = message[0].lower() + message[1:]
+        raise ConfigError(f"{source}: {_format_path(parts)}: {message.replace('`', '')}{got}") from None
+
+
+def read_yaml(path: Path) -> Any:
+    """Return the parsed YAML document at ``path``; raise ConfigError on a missing file or bad syntax."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        raise ConfigError(f"{path}: invalid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+
+
+def apply_override(data: dict[str, Any], assignment: str) -> None:
+    """Set ``a.b.c=value`` (value parsed as YAML) in the raw config mapping ``data``, in place."""
+    key, sep, raw = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {assignment!r}: expected key.path=value")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {key}: cannot parse value {raw!r}") from None
+    node = data
+    parts = key.split(".")
+    for i, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"--set {key}: {'.'.join(parts[: i + 1])} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def load_config(
+    path: Path | None = None,
+    overrides: Sequence[str] = (),
+    *,
+    sections: Mapping[str, Section] | None = None,
+) -> Config:
+    """Return the validated config from an optional YAML file, whole ``sections`` replaced, then ``--set``."""
+    data: Any = {} if path is None else read_yaml(path)
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    for name, section in (sections or {}).items():
+        data[name] = to_builtins(section)
+    for assignment in overrides:
+        apply_override(data, assignment)
+    return decode(data, Config, source=str(path) if path is not None else "config")
+
+
+def to_builtins(config: Section) -> dict[str, Any]:
+    """Return the config as plain dicts/lists (for printing or JSON)."""
+    out: dict[str, Any] = msgspec.to_builtins(config)
+    return out

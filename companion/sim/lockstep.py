@@ -1,0 +1,208 @@
+"""Lockstep batch simulation: the pure core (plant, control law, thrust map) stepped on a simulated clock.
+
+No sockets, no sleeps: runs as fast as the CPU allows. The plant is integrated with RK4 at the scenario's
+physics rate; the controller runs at ``control.rate_hz`` on the state it is shown; commands reach the plant
+through the attitude loop's pure delay; the vehicle's true thrust map (its own hover thrust) turns the
+normalised command into newtons, so a wrong configured hover thrust shows up as it would in flight.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.config import Config, command_limits, hover_thrust_estimator, load_config, thrust_map
+from companion.control import ControlLaw, FullOrderLaw, PaperLaw
+from companion.dynamics import CommandDelay, hover_state, plant_derivative, rk4_step
+from companion.metrics import (
+    PHASE_CODES,
+    FlightMetrics,
+    FlightRecord,
+    compute_metrics,
+    step_response_figures,
+)
+from companion.sim.scenarios import Scenario, StepSpec
+from companion.state import EUL, POS, VEL, VehicleState
+
+FloatArray = npt.NDArray[np.float64]
+
+#: A run is declared diverged when the true position is this far from the reference, m.
+DIVERGENCE_M = 10.0
+
+
+def build_law(config: Config) -> ControlLaw:
+    """Return the configured control law on the configured vehicle model."""
+    model = config.vehicle.plant_params()
+    limits = command_limits(config)
+    if config.control.law == "paper":
+        return PaperLaw(config.control.paper.gains(), model, limits)
+    return FullOrderLaw(config.control.full_order.gains(), model, limits)
+
+
+def scenario_config(scenario: Scenario, path: Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Return the config for a scenario run: the file's, with the scenario's vehicle as the model, then the
+    scenario's ``set`` overrides, then the user's (which win)."""
+    return load_config(path, [*scenario.set, *overrides], sections={"vehicle": scenario.vehicle})
+
+
+@dataclass(frozen=True)
+class LockstepResult:
+    """A finished lockstep run: the record, its metrics and how fast it ran."""
+
+    record: FlightRecord
+    metrics: FlightMetrics
+    wall_time_s: float
+    realtime_factor: float
+    diverged_at_s: float | None
+
+
+def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepResult:
+    """Return the result of flying ``scenario`` with ``config`` (already merged with the scenario)."""
+    rng = np.random.default_rng(seed)
+    trajectory = scenario.trajectory()
+    plant = scenario.vehicle.plant_params()  # the truth
+    true_thrust = replace(
+        thrust_map(config), hover_thrust=scenario.vehicle.hover_thrust, mass_kg=scenario.vehicle.mass_kg
+    )
+    wind = scenario.wind.field()
+    law = build_law(config)
+    hte = hover_thrust_estimator(config)
+    hte_on = config.control.hover_thrust_estimator.enabled
+    hover_est = hte.initial(config.vehicle.hover_thrust)
+
+    dt = 1.0 / config.control.rate_hz
+    substeps = max(1, round(scenario.physics_rate_hz / config.control.rate_hz))
+    h = dt / substeps
+    n = math.floor(trajectory.duration_s / dt + 1e-9) + 1
+
+    start = trajectory.sample(0.0)
+    x = hover_state(start.position_m, start.yaw_rad)
+    delay = CommandDelay(
+        plant.attitude.delay_s, [plant.mass_kg * plant.gravity_m_s2, 0.0, 0.0, start.yaw_rad]
+    )
+    noise = scenario.sensors.state_noise
+    sig = np.concatenate(
+        [
+            np.full(3, noise.position_m),
+            np.full(3, noise.velocity_m_s),
+            np.full(3, math.radians(noise.attitude_deg)),
+            np.full(3, noise.attitude_rate_rad_s),
+        ]
+    )
+    accel_sigma = scenario.sensors.accel_sigma_m_s2
+    hte_every = max(1, round(config.control.rate_hz / scenario.sensors.attitude.rate_hz))
+
+    cols = {
+        name: np.full((n, 3), np.nan)
+        for name in ("ref_p", "ref_v", "true_p", "true_v", "true_e", "est_p", "est_v", "est_e", "cmd_e")
+    }
+    t_col = np.zeros(n)
+    phase_col = np.zeros(n, dtype=np.int8)
+    thrust_col = np.zeros(n)
+    thrust_norm_col = np.zeros(n)
+    hover_col = np.zeros(n)
+    diverged_at: float | None = None
+
+    wall0 = time.perf_counter()
+    rows = n
+    for k in range(n):
+        t = k * dt
+        ref_now = trajectory.sample(t)
+        x_seen = x + sig * rng.standard_normal(12)
+        state = VehicleState.from_vector(t, x_seen)
+        ref_ahead = trajectory.sample(t + law.lookahead_s) if law.lookahead_s > 0.0 else ref_now
+        cmd = law.command(state, ref_ahead)
+        tmap = thrust_map(config, hover_est.hover_thrust)
+        thrust_norm = tmap.normalise(cmd.thrust_n)
+        u_true = np.array([true_thrust.newtons(thrust_norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad])
+        delay.push(t, u_true)
+
+        t_col[k] = t
+        phase_col[k] = PHASE_CODES[ref_now.phase]
+        cols["ref_p"][k] = ref_now.position_m
+        cols["ref_v"][k] = ref_now.velocity_m_s
+        cols["true_p"][k] = x[POS]
+        cols["true_v"][k] = x[VEL]
+        cols["true_e"][k] = x[EUL]
+        cols["est_p"][k] = x_seen[POS]
+        cols["est_v"][k] = x_seen[VEL]
+        cols["est_e"][k] = x_seen[EUL]
+        cols["cmd_e"][k] = (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad)
+        thrust_col[k] = cmd.thrust_n
+        thrust_norm_col[k] = thrust_norm
+        hover_col[k] = hover_est.hover_thrust
+
+        err = float(np.linalg.norm(x[POS] - ref_now.position_m))
+        if not math.isfinite(err) or err > DIVERGENCE_M:
+            diverged_at = t
+            rows = k + 1
+            break
+
+        for i in range(substeps):
+            ts = t + i * h
+            u = delay.applied(ts)
+
+            def f(tt: float, xx: FloatArray, u: FloatArray = u) -> FloatArray:
+                return plant_derivative(tt, xx, u, plant, wind)
+
+            x = rk4_step(f, ts, x, h)
+
+        if hte_on and k % hte_every == 0:
+            u = delay.applied(t + dt)
+            az = plant_derivative(t + dt, x, u, plant, wind)[5] + accel_sigma * rng.standard_normal()
+            tilt_cos = math.cos(x_seen[EUL][0]) * math.cos(x_seen[EUL][1])
+            hover_est = hte.update(hover_est, dt * hte_every, az, thrust_norm, tilt_cos)
+    wall = time.perf_counter() - wall0
+
+    record = FlightRecord(
+        t_s=t_col[:rows],
+        phase=phase_col[:rows],
+        ref_position_m=cols["ref_p"][:rows],
+        ref_velocity_m_s=cols["ref_v"][:rows],
+        true_position_m=cols["true_p"][:rows],
+        true_velocity_m_s=cols["true_v"][:rows],
+        true_euler_rad=cols["true_e"][:rows],
+        est_position_m=cols["est_p"][:rows],
+        est_velocity_m_s=cols["est_v"][:rows],
+        est_euler_rad=cols["est_e"][:rows],
+        cmd_euler_rad=cols["cmd_e"][:rows],
+        cmd_thrust_n=thrust_col[:rows],
+        cmd_thrust_normalised=thrust_norm_col[:rows],
+        hover_thrust=hover_col[:rows],
+    )
+    metrics = compute_metrics(
+        record,
+        scenario=scenario.name,
+        law=config.control.law,
+        completed=diverged_at is None,
+        settle_s=scenario.settle_s,
+    )
+    extra: dict[str, float] = {"realtime_factor": (rows * dt) / wall if wall > 0 else math.inf}
+    if isinstance(scenario.reference, StepSpec):
+        ref = scenario.reference
+        for axis, name in enumerate("xyz"):
+            if abs(ref.end_m[axis] - ref.start_m[axis]) > 1e-9:
+                figs = step_response_figures(
+                    record.t_s,
+                    record.true_position_m[:, axis],
+                    ref.start_m[axis],
+                    ref.end_m[axis],
+                    ref.step_at_s,
+                )
+                extra.update({f"step_{name}_{k}": v for k, v in figs.items()})
+    if diverged_at is not None:
+        extra["diverged_at_s"] = diverged_at
+    metrics = replace(metrics, extra=extra)
+    return LockstepResult(
+        record=record,
+        metrics=metrics,
+        wall_time_s=wall,
+        realtime_factor=extra["realtime_factor"],
+        diverged_at_s=diverged_at,
+    )

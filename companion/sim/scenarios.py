@@ -1,0 +1,145 @@
+"""Benchmark scenarios (DESIGN.md section 4): the simulated vehicle, sensors, wind and reference.
+
+A scenario is a YAML file in ``configs/scenarios/``; ``--scenario NAME`` finds ``NAME.yaml`` there (or takes a
+path). Its ``vehicle`` section is the simulated truth and, unless ``set`` says otherwise, also the model the
+controller uses; ``set`` lists config overrides (``key.path=value``) applied for the run, e.g. a model error.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+
+from companion.config import Positive, Section, Vec3, VehicleConfig, decode, read_yaml
+from companion.dynamics import ConstantWind, GustyWind, WindField, no_wind
+from companion.errors import ConfigError
+from companion.planning.reference import HoverReference, ReferenceTrajectory, StepReference
+
+
+class HoverSpec(Section, frozen=True, tag_field="kind", tag="hover"):
+    """Hold one position."""
+
+    position_m: Vec3 = (0.0, 0.0, 1.0)
+    duration_s: Positive = 60.0
+    yaw_deg: float = 0.0
+
+
+class StepSpec(Section, frozen=True, tag_field="kind", tag="step"):
+    """Hold ``start_m``, then a raw step to ``end_m`` at ``step_at_s``."""
+
+    start_m: Vec3 = (0.0, 0.0, 1.0)
+    end_m: Vec3 = (1.0, 0.0, 2.0)
+    step_at_s: Annotated[float, msgspec.Meta(ge=0.0)] = 1.0
+    duration_s: Positive = 10.0
+    yaw_deg: float = 0.0
+
+
+ReferenceSpec = HoverSpec | StepSpec
+
+
+class WindSpec(Section, frozen=True):
+    """External acceleration on the vehicle (ENU, m/s^2): a mean plus optional gusts."""
+
+    mean_m_s2: Vec3 = (0.0, 0.0, 0.0)
+    gust_std_m_s2: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    seed: int = 0
+
+    def field(self) -> WindField:
+        """Return the wind as a function of time."""
+        if self.gust_std_m_s2 > 0.0:
+            return GustyWind(self.mean_m_s2, self.gust_std_m_s2, self.seed)
+        if any(self.mean_m_s2):
+            return ConstantWind(self.mean_m_s2)
+        return no_wind
+
+
+class CameraSensorSpec(Section, frozen=True):
+    """Marker position fixes (DESIGN.md section 4: 0.01 m per axis, 20 Hz, 50 ms old on arrival)."""
+
+    sigma_m: Annotated[float, msgspec.Meta(ge=0.0)] = 0.01
+    rate_hz: Positive = 20.0
+    latency_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
+
+
+class AttitudeSensorSpec(Section, frozen=True):
+    """The autopilot's attitude and body-rate telemetry (0.5 deg, 0.01 rad/s, 50 Hz)."""
+
+    sigma_deg: Annotated[float, msgspec.Meta(ge=0.0)] = 0.5
+    rate_sigma_rad_s: Annotated[float, msgspec.Meta(ge=0.0)] = 0.01
+    rate_hz: Positive = 50.0
+
+
+class StateNoiseSpec(Section, frozen=True):
+    """White noise added to the true state that the controller sees (standing in for an estimator)."""
+
+    position_m: Annotated[float, msgspec.Meta(ge=0.0)] = 0.002
+    velocity_m_s: Annotated[float, msgspec.Meta(ge=0.0)] = 0.005
+    attitude_deg: Annotated[float, msgspec.Meta(ge=0.0)] = 0.5
+    attitude_rate_rad_s: Annotated[float, msgspec.Meta(ge=0.0)] = 0.01
+
+
+class SensorsSpec(Section, frozen=True):
+    """What the simulated vehicle's sensors deliver."""
+
+    camera: CameraSensorSpec = CameraSensorSpec()
+    attitude: AttitudeSensorSpec = AttitudeSensorSpec()
+    #: Vertical-acceleration noise of the IMU feeding the hover-thrust estimator, m/s^2.
+    accel_sigma_m_s2: Annotated[float, msgspec.Meta(ge=0.0)] = 0.1
+    state_noise: StateNoiseSpec = StateNoiseSpec()
+
+
+class Scenario(Section, frozen=True):
+    """One benchmark scenario."""
+
+    name: str
+    description: str = ""
+    vehicle: VehicleConfig = VehicleConfig()
+    reference: ReferenceSpec = HoverSpec()
+    wind: WindSpec = WindSpec()
+    sensors: SensorsSpec = SensorsSpec()
+    #: Physics integration rate of the lockstep simulation, Hz (RK4).
+    physics_rate_hz: Annotated[float, msgspec.Meta(ge=50.0, le=5000.0)] = 200.0
+    #: Time after the start that hover statistics ignore (transients), s.
+    settle_s: Annotated[float, msgspec.Meta(ge=0.0)] = 5.0
+    #: Config overrides for this run, ``key.path=value``.
+    set: list[str] = msgspec.field(default_factory=list)
+
+    def trajectory(self) -> ReferenceTrajectory:
+        """Return the reference the scenario flies."""
+        ref = self.reference
+        if isinstance(ref, HoverSpec):
+            return HoverReference(ref.position_m, ref.duration_s, math.radians(ref.yaw_deg))
+        return StepReference(ref.start_m, ref.end_m, ref.step_at_s, ref.duration_s, math.radians(ref.yaw_deg))
+
+
+def scenario_dirs() -> list[Path]:
+    """Return where named scenarios are looked up: the checkout's configs/, then /etc/companion."""
+    repo = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+    return [repo, Path("/etc/companion/scenarios")]
+
+
+def available_scenarios() -> list[str]:
+    """Return the names of the scenarios found in :func:`scenario_dirs`."""
+    names: set[str] = set()
+    for d in scenario_dirs():
+        if d.is_dir():
+            names.update(p.stem for p in d.glob("*.yaml"))
+    return sorted(names)
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """Return the scenario named ``name_or_path`` (or read from that path); ConfigError if unknown/invalid."""
+    path = Path(name_or_path)
+    if not (path.suffix in (".yaml", ".yml") and path.exists()):
+        for d in scenario_dirs():
+            candidate = d / f"{name_or_path}.yaml"
+            if candidate.exists():
+                path = candidate
+                break
+        else:
+            known = ", ".join(available_scenarios()) or "none found"
+            raise ConfigError(f"scenario {name_or_path!r}: not found (known: {known})")
+    return decode(read_yaml(path), Scenario, source=str(path))
