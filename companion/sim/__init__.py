@@ -1,0 +1,1 @@
+"""Simulation: benchmark scenarios and the lockstep batch simulator of the pure core."""
