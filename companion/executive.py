@@ -37,6 +37,8 @@ FloatArray = npt.NDArray[np.float64]
 #: PX4 mode names the executive compares against (as the link reports them).
 MODE_OFFBOARD = "OFFBOARD"
 MODE_LAND = "AUTO.LAND"
+#: The reason logged when a route has been flown to its end (``report`` counts such a flight as completed).
+ROUTE_COMPLETE = "route complete"
 
 
 class FlightState(enum.Enum):
@@ -421,7 +423,7 @@ def step(
         assert s.reference is not None
         if t >= s.reference.finished_at_s:
             end = s.reference.sample(t)
-            go(FlightState.LANDING, "route complete", reference=_hold(t, end.position_m, end.yaw_rad))
+            go(FlightState.LANDING, ROUTE_COMPLETE, reference=_hold(t, end.position_m, end.yaw_rad))
     elif f is FlightState.LANDING:
         in_land = obs.vehicle_mode == MODE_LAND
         # Keep the hold setpoint streaming until PX4 confirms LAND, so no offboard-loss gap opens.

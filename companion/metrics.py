@@ -21,6 +21,8 @@ from companion.planning.reference import Phase
 FloatArray = npt.NDArray[np.float64]
 
 PHASE_CODES: dict[Phase, int] = {Phase.HOLD_BEFORE: 0, Phase.ROUTE: 1, Phase.HOLD_AFTER: 2}
+#: Phase code of samples outside a mission (take-off, landing, idle).
+NO_PHASE = -1
 
 
 @dataclass(frozen=True)
@@ -111,9 +113,12 @@ def compute_metrics(
     t = record.t_s
     p = record.true_position_m
     ref = record.ref_position_m
-    hold = (record.phase == PHASE_CODES[Phase.HOLD_BEFORE]) & (t >= t[0] + settle_s) if len(t) else t > 0
+    in_hold = record.phase == PHASE_CODES[Phase.HOLD_BEFORE]
+    # The settling time counts from the start of the hold (a daemon log starts before take-off).
+    hold_start = t[in_hold][0] if np.any(in_hold) else 0.0
+    hold = in_hold & (t >= hold_start + settle_s)
     route = record.phase == PHASE_CODES[Phase.ROUTE]
-    finite = np.all(np.isfinite(p), axis=1)
+    finite = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(ref), axis=1)
     hold &= finite
     route &= finite
     if np.any(hold):

@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.config import load_config
+from companion.config import load_config, to_builtins
+from companion.executive import ROUTE_COMPLETE
+from companion.flightlog import write_record
 from companion.log import configure_logging
 from companion.metrics import FlightMetrics
 from companion.sim.lockstep import run_lockstep, scenario_config
@@ -36,6 +38,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--law", choices=["full_order", "paper"], help="control law (default: from the config)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as one JSON object")
+    p.add_argument(
+        "--log", type=Path, metavar="DIR", help="write the run as a flight log (see `companion report`)"
+    )
     p.set_defaults(run=run)
 
 
@@ -87,4 +92,15 @@ def run(args: argparse.Namespace) -> int:
     print(format_metrics(result.metrics))
     if args.json:
         args.json.write_text(json.dumps(result.metrics.as_json(), indent=2) + "\n", encoding="utf-8")
+    if args.log:
+        meta = {
+            "scenario": scenario.name,
+            "law": config.control.law,
+            "mode": "lockstep",
+            "seed": args.seed,
+            "config": to_builtins(config),
+        }
+        events = [ROUTE_COMPLETE] if result.metrics.completed else ["diverged"]
+        write_record(args.log, result.record, meta, events)
+        print(f"  flight log   {args.log}")
     return 0 if result.metrics.completed else 1

@@ -1,0 +1,1 @@
+"""The daemon: one asyncio process that composes the pure core with the camera, MAVLink and the operator."""

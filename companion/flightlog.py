@@ -1,0 +1,323 @@
+"""Flight logs: one directory per flight with a 100 Hz table, an events file and the run's metadata.
+
+Layout of ``LOGDIR``::
+
+    flight.csv    one row per control tick, columns :data:`COLUMNS` (units in the names; NaN = unknown)
+    events.jsonl  one JSON object per line: {"t_s", "wall_time", "event", ...}
+    meta.json     version, config, mission, start time
+
+Rows go through a bounded queue to a writer thread, so a slow disk never stalls the control loop; the
+writer flushes to the OS at least every ``flush_interval_s`` (a crash of the process loses at most that
+much; ``fsync`` optionally protects against power loss too). When the queue is full (the disk is slower
+than 100 rows/s for longer than the queue lasts) rows are dropped and counted, never blocking the loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.metrics import NO_PHASE, PHASE_CODES, FlightRecord
+from companion.planning.reference import Phase
+
+FloatArray = npt.NDArray[np.float64]
+
+_XYZ = ("x", "y", "z")
+_V = ("vx", "vy", "vz")
+_E = ("roll", "pitch", "yaw")
+
+#: The columns of flight.csv, in order. String columns: ``state``, ``phase``.
+COLUMNS: tuple[str, ...] = (
+    "t_s",
+    "tick_s",
+    "state",
+    "phase",
+    "stream",
+    *(f"ref_{a}_m" for a in _XYZ),
+    *(f"ref_{a}_m_s" for a in _V),
+    "ref_yaw_rad",
+    *(f"est_{a}_m" for a in _XYZ),
+    *(f"est_{a}_m_s" for a in _V),
+    *(f"est_{a}_rad" for a in _E),
+    *(f"est_w{a}_m_s2" for a in _XYZ),
+    *(f"true_{a}_m" for a in _XYZ),
+    *(f"true_{a}_m_s" for a in _V),
+    *(f"true_{a}_rad" for a in _E),
+    *(f"fix_{a}_m" for a in _XYZ),
+    "fix_age_s",
+    *(f"att_{a}_rad" for a in _E),
+    *(f"cmd_{a}_rad" for a in _E),
+    "cmd_thrust_n",
+    "cmd_thrust_norm",
+    "hover_thrust",
+    "lateness_ms",
+    "work_ms",
+    "latency_ms",
+)
+_STRING_COLUMNS = {"state", "phase"}
+
+_STOP = object()
+
+
+def _format(value: object) -> str:
+    if isinstance(value, str):
+        return value
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, float | int | np.floating | np.integer):
+        v = float(value)
+        return "nan" if not math.isfinite(v) else f"{v:.7g}"
+    raise TypeError(f"cannot log {type(value).__name__}")
+
+
+class FlightLogWriter:
+    """Writes one flight's log directory from the daemon without blocking it."""
+
+    def __init__(
+        self,
+        directory: Path,
+        meta: dict[str, Any],
+        *,
+        flush_interval_s: float = 1.0,
+        queue_rows: int = 6000,
+        fsync: bool = False,
+    ) -> None:
+        self.directory = directory
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n", encoding="utf-8")
+        self.flush_interval_s = flush_interval_s
+        self.fsync = fsync
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=queue_rows)
+        self.rows_written = 0
+        self.rows_dropped = 0
+        self.events_written = 0
+        self.write_errors = 0
+        self._table: TextIO = (directory / "flight.csv").open("w", encoding="utf-8", newline="")
+        self._events: TextIO = (directory / "events.jsonl").open("a", encoding="utf-8")
+        self._csv = csv.writer(self._table)
+        self._csv.writerow(COLUMNS)
+        self._table.flush()
+        self._thread = threading.Thread(target=self._run, name=f"flightlog:{directory.name}", daemon=True)
+        self._thread.start()
+
+    def row(self, values: Sequence[object]) -> None:
+        """Queue one table row (values in :data:`COLUMNS` order); dropped and counted if the queue is full."""
+        if len(values) != len(COLUMNS):
+            raise ValueError(f"flight log row has {len(values)} values, expected {len(COLUMNS)}")
+        try:
+            self._queue.put_nowait(("row", tuple(values)))
+        except queue.Full:
+            self.rows_dropped += 1
+
+    def event(self, t_s: float, text: str, **fields: Any) -> None:
+        """Queue one event line (events are never dropped: they wait if the queue is full)."""
+        record = {"t_s": round(t_s, 4), "wall_time": datetime.now(UTC).isoformat(), "event": text, **fields}
+        self._queue.put(("event", record))
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_interval_s / 2)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if isinstance(item, tuple):
+                kind: str = item[0]
+                payload: Any = item[1]
+                try:
+                    if kind == "row":
+                        self._csv.writerow([_format(v) for v in payload])
+                        self.rows_written += 1
+                    else:
+                        self._events.write(json.dumps(payload, default=str) + "\n")
+                        self.events_written += 1
+                except (OSError, TypeError, ValueError):
+                    self.write_errors += 1
+            if time.monotonic() - last_flush >= self.flush_interval_s:
+                self._flush()
+                last_flush = time.monotonic()
+        self._flush()
+
+    def _flush(self) -> None:
+        for f in (self._table, self._events):
+            try:
+                f.flush()
+                if self.fsync:
+                    os.fsync(f.fileno())
+            except OSError:
+                self.write_errors += 1
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is queued, flush and close the files (bounded by ``timeout_s``)."""
+        if self._thread.is_alive():
+            with contextlib.suppress(queue.Full):
+                self._queue.put(_STOP, timeout=timeout_s)
+            self._thread.join(timeout_s)
+        for f in (self._table, self._events):
+            with contextlib.suppress(OSError):
+                f.close()
+
+    def stats(self) -> dict[str, int]:
+        """Return the writer's counters for ``status``."""
+        return {
+            "rows_written": self.rows_written,
+            "rows_dropped": self.rows_dropped,
+            "queue_depth": self._queue.qsize(),
+            "events_written": self.events_written,
+            "write_errors": self.write_errors,
+        }
+
+
+def new_flight_directory(root: Path, name: str, now: datetime | None = None) -> Path:
+    """Return a fresh directory name under ``root`` for a flight: ``YYYYmmdd-HHMMSS-name``."""
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%d-%H%M%S")
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)[:40] or "flight"
+    path = root / f"{stamp}-{safe}"
+    n = 1
+    while path.exists():
+        n += 1
+        path = root / f"{stamp}-{safe}-{n}"
+    return path
+
+
+# --- reading -----------------------------------------------------------------------------------------
+
+
+def read_table(path: Path) -> dict[str, Any]:
+    """Return the columns of a flight.csv as arrays (floats; ``state``/``phase`` as string arrays).
+
+    A last line cut short by a crash is ignored; unknown columns are kept, missing ones are NaN.
+    """
+    with path.open(encoding="utf-8", newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise ValueError(f"{path}: empty flight table") from None
+        rows = [r for r in reader if len(r) == len(header)]
+    columns: dict[str, Any] = {}
+    for i, name in enumerate(header):
+        values = [r[i] for r in rows]
+        if name in _STRING_COLUMNS:
+            columns[name] = np.array(values, dtype=object)
+        else:
+            columns[name] = np.array([_parse_float(v) for v in values], dtype=np.float64)
+    n = len(rows)
+    for name in COLUMNS:
+        if name not in columns:
+            columns[name] = (
+                np.full(n, np.nan) if name not in _STRING_COLUMNS else np.array([""] * n, dtype=object)
+            )
+    return columns
+
+
+def _parse_float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+def _stack(columns: dict[str, Any], names: Sequence[str]) -> FloatArray:
+    return np.stack([np.asarray(columns[n], dtype=np.float64) for n in names], axis=1)
+
+
+def record_from_table(columns: dict[str, Any]) -> FlightRecord:
+    """Return the flight record (the input of :func:`companion.metrics.compute_metrics`) of a flight table."""
+    codes = {p.value: c for p, c in PHASE_CODES.items()}
+    phase = np.array([codes.get(str(v), NO_PHASE) for v in columns["phase"]], dtype=np.int8)
+    return FlightRecord(
+        t_s=np.asarray(columns["t_s"], dtype=np.float64),
+        phase=phase,
+        ref_position_m=_stack(columns, [f"ref_{a}_m" for a in _XYZ]),
+        ref_velocity_m_s=_stack(columns, [f"ref_{a}_m_s" for a in _V]),
+        true_position_m=_stack(columns, [f"true_{a}_m" for a in _XYZ]),
+        true_velocity_m_s=_stack(columns, [f"true_{a}_m_s" for a in _V]),
+        true_euler_rad=_stack(columns, [f"true_{a}_rad" for a in _E]),
+        est_position_m=_stack(columns, [f"est_{a}_m" for a in _XYZ]),
+        est_velocity_m_s=_stack(columns, [f"est_{a}_m_s" for a in _V]),
+        est_euler_rad=_stack(columns, [f"est_{a}_rad" for a in _E]),
+        cmd_euler_rad=_stack(columns, [f"cmd_{a}_rad" for a in _E]),
+        cmd_thrust_n=np.asarray(columns["cmd_thrust_n"], dtype=np.float64),
+        cmd_thrust_normalised=np.asarray(columns["cmd_thrust_norm"], dtype=np.float64),
+        hover_thrust=np.asarray(columns["hover_thrust"], dtype=np.float64),
+    )
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """Return the events of an events.jsonl (a line cut short by a crash is skipped)."""
+    events: list[dict[str, Any]] = []
+    if not path.exists():
+        return events
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            item = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(item, dict):
+            events.append(item)
+    return events
+
+
+def write_record(
+    directory: Path, record: FlightRecord, meta: dict[str, Any], events: Sequence[str] = ()
+) -> Path:
+    """Write a finished flight record (e.g. a lockstep run) as a flight log directory; return it."""
+    names = {code: p.value for p, code in PHASE_CODES.items()}
+    writer = FlightLogWriter(directory, meta, queue_rows=len(record.t_s) + 16)
+    nan3 = (math.nan,) * 3
+    for i in range(len(record.t_s)):
+        phase = names.get(int(record.phase[i]), "")
+        writer.row(
+            (
+                record.t_s[i],
+                record.t_s[i],
+                "route" if phase else "",
+                phase,
+                1,
+                *record.ref_position_m[i],
+                *record.ref_velocity_m_s[i],
+                math.nan,
+                *record.est_position_m[i],
+                *record.est_velocity_m_s[i],
+                *record.est_euler_rad[i],
+                *nan3,
+                *record.true_position_m[i],
+                *record.true_velocity_m_s[i],
+                *record.true_euler_rad[i],
+                *nan3,
+                math.nan,
+                *nan3,
+                *record.cmd_euler_rad[i],
+                record.cmd_thrust_n[i],
+                record.cmd_thrust_normalised[i],
+                record.hover_thrust[i],
+                math.nan,
+                math.nan,
+                math.nan,
+            )
+        )
+    for text in events:
+        writer.event(float(record.t_s[-1]) if len(record.t_s) else 0.0, text)
+    writer.close()
+    return directory
+
+
+def phase_name(phase: Phase | None) -> str:
+    """Return the string stored in the ``phase`` column (empty outside a mission)."""
+    return "" if phase is None else phase.value

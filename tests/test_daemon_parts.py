@@ -1,0 +1,91 @@
+"""Daemon building blocks: sd_notify, mailboxes and queues, the deadline ticker."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import socket
+import statistics
+from pathlib import Path
+
+import pytest
+
+from companion.daemon.channels import DropOldestQueue, Mailbox
+from companion.daemon.clock import LoopStats, ManualClock, MonotonicClock, ticker
+from companion.daemon.notify import Notifier
+
+
+def test_that_sd_notify_sends_the_systemd_datagrams(tmp_path: Path) -> None:
+    path = tmp_path / "notify.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(path))
+    server.settimeout(2.0)
+    n = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "4000000"})
+    assert n.enabled and n.watchdog_interval_s == 2.0
+    assert n.ready("flying nothing yet")
+    assert n.watchdog() and n.status("ok") and n.stopping()
+    got = [server.recv(4096).decode() for _ in range(4)]
+    assert got == ["READY=1\nSTATUS=flying nothing yet", "WATCHDOG=1", "STATUS=ok", "STOPPING=1"]
+    server.close()
+
+
+def test_that_sd_notify_is_silent_outside_systemd() -> None:
+    n = Notifier({})
+    assert not n.enabled and not n.ready() and n.watchdog_interval_s is None
+
+
+def test_that_a_notify_socket_that_vanished_is_counted_not_raised(tmp_path: Path) -> None:
+    n = Notifier({"NOTIFY_SOCKET": str(tmp_path / "gone.sock")})
+    assert not n.watchdog() and n.errors == 1
+
+
+def test_that_a_mailbox_keeps_the_latest_and_counts_overwrites() -> None:
+    box: Mailbox[int] = Mailbox("m")
+    box.put(1)
+    box.put(2)
+    assert box.take() == 2 and box.take() is None
+    assert box.stats() == {"put": 2, "dropped": 1, "depth": 0}
+
+
+def test_that_a_drop_oldest_queue_bounds_its_depth_and_counts_drops() -> None:
+    q: DropOldestQueue[int] = DropOldestQueue("q", 3)
+    for i in range(10):
+        q.put(i)
+    assert q.drain() == [7, 8, 9]
+    assert q.stats()["dropped"] == 7 and q.stats()["max_depth"] == 3
+
+
+def test_that_the_ticker_skips_missed_ticks_instead_of_bursting() -> None:
+    async def run() -> list[int]:
+        clock = ManualClock(0.0)
+        seen = []
+        async for tick in ticker(clock, 0.01, start_s=0.0):
+            seen.append(tick.index)
+            if tick.index == 2:
+                clock.t_s = 0.0555  # a stall of 35 ms
+            if len(seen) == 5:
+                break
+        return seen
+
+    assert asyncio.run(run()) == [0, 1, 2, 5, 6]
+
+
+@pytest.mark.parametrize("_", range(1))
+def test_that_the_real_ticker_keeps_a_10ms_grid_without_drift(_: int) -> None:
+    async def run() -> tuple[list[float], LoopStats]:
+        clock = MonotonicClock()
+        stats = LoopStats()
+        due: list[float] = []
+        async for tick in ticker(clock, 0.01):
+            stats.record(tick)
+            due.append(tick.due_s)
+            if tick.index >= 200:
+                break
+        return due, stats
+
+    due, stats = asyncio.run(run())
+    # The grid is absolute: tick k is due at start + k * 10 ms, whatever the lateness was.
+    assert all(abs((d - due[0]) - round((d - due[0]) / 0.01) * 0.01) < 1e-9 for d in due)
+    # Median lateness well under a millisecond (host stalls only show in the high percentiles).
+    assert stats.summary()["lateness_p50_ms"] < 1.0
+    assert statistics.median([b - a for a, b in itertools.pairwise(due)]) == pytest.approx(0.01)
