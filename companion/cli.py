@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "companion.commands.sim",
     "companion.commands.config_cmd",
     "companion.commands.report",
+    "companion.commands.ops",
 )
 
 

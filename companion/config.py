@@ -24,6 +24,7 @@ from companion.control.paper import PaperGains
 from companion.control.thrust import HoverThrustEstimator, ThrustMap
 from companion.dynamics import STANDARD_GRAVITY_M_S2, AttitudeResponse, PlantParams
 from companion.errors import ConfigError
+from companion.executive import EngageMode, ExecutiveParams, FailsafeAction
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -133,6 +134,85 @@ class ControlConfig(Section, frozen=True):
     hover_thrust_estimator: HoverThrustConfig = HoverThrustConfig()
 
 
+# --- executive -------------------------------------------------------------------------------------------
+
+
+class GeofenceConfig(Section, frozen=True):
+    """An ENU box the vehicle must stay in (m); a breach beyond the margin ends the flight."""
+
+    min_m: Vec3
+    max_m: Vec3
+
+    def __post_init__(self) -> None:
+        if any(lo >= hi for lo, hi in zip(self.min_m, self.max_m, strict=True)):
+            raise ValueError(f"min_m must be below max_m on every axis, got {self.min_m} and {self.max_m}")
+
+
+class ExecutiveConfig(Section, frozen=True):
+    """The mission executive: how OFFBOARD is entered, take-off, and the failsafes."""
+
+    engage: Literal["pilot", "auto"] = "pilot"
+    prestream_s: Annotated[float, msgspec.Meta(ge=1.0, le=10.0)] = 1.5
+    engage_timeout_s: Positive = 15.0
+    request_retry_s: Positive = 1.0
+    max_requests: Annotated[int, msgspec.Meta(ge=1, le=100)] = 5
+    takeoff_speed_m_s: Positive = 0.5
+    takeoff_accel_m_s2: Positive = 0.5
+    transfer_speed_m_s: Positive = 0.5
+    transfer_accel_m_s2: Positive = 0.5
+    max_yaw_rate_deg_s: Positive = 30.0
+    failsafe_action: Literal["land", "stop_streaming"] = "land"
+    max_fix_age_s: Positive = 2.5
+    geofence: GeofenceConfig | None = None
+    geofence_margin_m: NonNegative = 0.5
+    land_confirm_timeout_s: Positive = 5.0
+
+    def params(self) -> ExecutiveParams:
+        """Return the executive's parameters."""
+        return ExecutiveParams(
+            engage=EngageMode(self.engage),
+            prestream_s=self.prestream_s,
+            engage_timeout_s=self.engage_timeout_s,
+            request_retry_s=self.request_retry_s,
+            max_requests=self.max_requests,
+            takeoff_speed_m_s=self.takeoff_speed_m_s,
+            takeoff_accel_m_s2=self.takeoff_accel_m_s2,
+            transfer_speed_m_s=self.transfer_speed_m_s,
+            transfer_accel_m_s2=self.transfer_accel_m_s2,
+            max_yaw_rate_rad_s=math.radians(self.max_yaw_rate_deg_s),
+            failsafe_action=FailsafeAction(self.failsafe_action),
+            max_fix_age_s=self.max_fix_age_s,
+            geofence_min_m=None if self.geofence is None else self.geofence.min_m,
+            geofence_max_m=None if self.geofence is None else self.geofence.max_m,
+            geofence_margin_m=self.geofence_margin_m,
+            land_confirm_timeout_s=self.land_confirm_timeout_s,
+        )
+
+
+# --- daemon --------------------------------------------------------------------------------------------
+
+FilePath = Annotated[str, msgspec.Meta(min_length=1, max_length=4096, pattern=r"^[^\x00]+$")]
+
+
+class DaemonConfig(Section, frozen=True):
+    """Where the daemon keeps its socket, state and logs, and how it shuts down."""
+
+    control_socket: FilePath = "/run/companion/control.sock"
+    #: Permission bits of the control socket, octal string.
+    socket_mode: Annotated[str, msgspec.Meta(pattern=r"^0?[0-7]{3}$")] = "0660"
+    #: Group allowed on the control socket besides the daemon's own user and root (null: none).
+    socket_group: str | None = None
+    max_request_bytes: Annotated[int, msgspec.Meta(ge=1024, le=16 * 1024 * 1024)] = 1024 * 1024
+    state_dir: FilePath = "/var/lib/companion"
+    log_dir: FilePath = "/var/log/companion"
+    log_flush_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 1.0
+    log_fsync: bool = False
+    #: How long SIGTERM waits for a landing before stopping anyway, s.
+    shutdown_timeout_s: Positive = 30.0
+    #: The ticker wakes this early and yields until the deadline (asyncio's timers are ~1 ms late), ms.
+    timer_spin_ms: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 1.5
+
+
 # --- logging -----------------------------------------------------------------------------------------
 
 
@@ -149,6 +229,8 @@ class Config(Section, frozen=True):
 
     vehicle: VehicleConfig = VehicleConfig()
     control: ControlConfig = ControlConfig()
+    executive: ExecutiveConfig = ExecutiveConfig()
+    daemon: DaemonConfig = DaemonConfig()
     logging: LoggingConfig = LoggingConfig()
 
 

@@ -38,6 +38,35 @@ control:
     accel_noise_m_s2: 0.5            # vertical acceleration measurement noise, m/s^2
     gate_sigma: 3.0                  # innovations beyond this many sigma are ignored
 
+executive:                    # the mission state machine (companion/executive.py)
+  engage: pilot               # pilot: the pilot switches PX4 to OFFBOARD while setpoints stream | auto: arm + OFFBOARD + take off
+  prestream_s: 1.5            # setpoints stream this long before OFFBOARD is requested (PX4 needs >= 1 s), s
+  engage_timeout_s: 15.0      # auto: give up engaging after this long, s
+  request_retry_s: 1.0        # re-send an unanswered arm/OFFBOARD/LAND request after this long, s
+  max_requests: 5             # ... at most this many times
+  takeoff_speed_m_s: 0.5      # climb to the mission altitude: peak speed, m/s
+  takeoff_accel_m_s2: 0.5     # ... peak acceleration, m/s^2
+  transfer_speed_m_s: 0.5     # move to the route's first point: peak speed, m/s
+  transfer_accel_m_s2: 0.5    # ... peak acceleration, m/s^2
+  max_yaw_rate_deg_s: 30.0    # yaw turn on the way to the first point, deg/s
+  failsafe_action: land       # land (PX4 LAND) | stop_streaming (PX4's COM_OBL_RC_ACT after COM_OF_LOSS_T)
+  max_fix_age_s: 2.5          # failsafe when the last camera fix is older, s (shorter gaps are flown on prediction)
+  geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
+  geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
+  land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s
+
+daemon:
+  control_socket: /run/companion/control.sock   # Unix socket of the operator CLI
+  socket_mode: "0660"         # its permission bits (octal string)
+  socket_group: null          # group allowed besides the service user and root, e.g. companion
+  max_request_bytes: 1048576  # larger control requests are refused, bytes
+  state_dir: /var/lib/companion   # uploaded mission, last flight state
+  log_dir: /var/log/companion     # flight logs go to LOG_DIR/flights/<time>-<mission>/
+  log_flush_interval_s: 1.0   # flight log reaches the OS at least this often, s (<= 1)
+  log_fsync: false            # also fsync each flush (protects against power loss; costs SD-card writes)
+  shutdown_timeout_s: 30.0    # SIGTERM while airborne: wait this long for the landing, s
+  timer_spin_ms: 1.5          # 100 Hz ticker wakes this early and yields to the deadline, ms
+
 logging:
   level: info                 # debug | info | warning | error
   format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json
