@@ -89,3 +89,33 @@ def test_that_the_real_ticker_keeps_a_10ms_grid_without_drift(_: int) -> None:
     # Median lateness well under a millisecond (host stalls only show in the high percentiles).
     assert stats.summary()["lateness_p50_ms"] < 1.0
     assert statistics.median([b - a for a, b in itertools.pairwise(due)]) == pytest.approx(0.01)
+
+
+def test_that_the_vehicle_time_model_fits_a_drifting_clock_from_delayed_messages() -> None:
+    import numpy as np
+
+    from companion.daemon.clock import VehicleTimeModel
+
+    rng = np.random.default_rng(4)
+    model = VehicleTimeModel(window_s=20.0)
+    rate, offset = 0.93, 12.5  # SITL running slower than wall time
+    for k in range(2000):
+        local = 100.0 + k * 0.01
+        vehicle = offset + rate * local
+        delay = 0.001 + rng.exponential(0.004)  # transport delay, always positive
+        model.add(vehicle, local + delay)
+    assert model.ready
+    assert abs(model.rate - rate) < 0.002
+    t = 118.0
+    assert abs(model.to_vehicle(t) - (offset + rate * t)) < 0.003
+    assert abs(model.to_local(model.to_vehicle(t)) - t) < 1e-9
+
+
+def test_that_a_vehicle_reboot_restarts_the_time_fit() -> None:
+    from companion.daemon.clock import VehicleTimeModel
+
+    model = VehicleTimeModel(min_samples=5)
+    for k in range(50):
+        model.add(500.0 + k * 0.01, 10.0 + k * 0.01)
+    model.add(0.5, 10.6)
+    assert model.resets == 1 and abs(model.to_vehicle(10.6) - 0.5) < 1e-9

@@ -132,3 +132,80 @@ async def ticker(clock: Clock, period_s: float, start_s: float | None = None) ->
         due = t0 + k * period_s
         yield Tick(index=k, due_s=due, now_s=now, lateness_s=now - due, skipped=skipped)
         k += 1
+
+
+class VehicleTimeModel:
+    """Maps the vehicle's clock (e.g. ATTITUDE.time_boot_ms) to the local monotonic clock and back.
+
+    ``vehicle = offset + rate * local``. PX4 SITL's SIH runs on its own lockstep clock that drifts from wall
+    time (sim/wall seen from 0.86 to 1.05), so the rate is fitted (least squares over a window) and the
+    offset taken from the *least delayed* sample: a message is always received after it was stamped, so
+    ``vehicle_i - rate * local_i`` is at most the true offset and its maximum over the window is the estimate.
+    A vehicle reboot (its clock jumping back) restarts the fit.
+    """
+
+    def __init__(self, window_s: float = 20.0, min_samples: int = 20) -> None:
+        self.window_s = window_s
+        self.min_samples = min_samples
+        self._samples: deque[tuple[float, float]] = deque()
+        self.rate = 1.0
+        self.offset_s: float | None = None
+        self.resets = 0
+
+    def add(self, vehicle_s: float, local_s: float) -> None:
+        """Record that a message stamped ``vehicle_s`` arrived at local time ``local_s``."""
+        if self._samples and vehicle_s < self._samples[-1][0] - 1.0:
+            self._samples.clear()  # the vehicle rebooted: its clock restarted
+            self.resets += 1
+        self._samples.append((vehicle_s, local_s))
+        while self._samples and local_s - self._samples[0][1] > self.window_s:
+            self._samples.popleft()
+        self._fit()
+
+    def _fit(self) -> None:
+        n = len(self._samples)
+        if n >= self.min_samples:
+            mv = sum(v for v, _ in self._samples) / n
+            ml = sum(lo for _, lo in self._samples) / n
+            sll = sum((lo - ml) ** 2 for _, lo in self._samples)
+            if sll > 1e-6:
+                slv = sum((lo - ml) * (v - mv) for v, lo in self._samples)
+                self.rate = min(max(slv / sll, 0.5), 2.0)
+        self.offset_s = max(v - self.rate * lo for v, lo in self._samples)
+
+    @property
+    def ready(self) -> bool:
+        """Return whether enough samples arrived for a fitted rate."""
+        return len(self._samples) >= self.min_samples
+
+    def to_vehicle(self, local_s: float) -> float:
+        """Return the vehicle time at local time ``local_s``."""
+        if self.offset_s is None:
+            return local_s
+        return self.offset_s + self.rate * local_s
+
+    def to_local(self, vehicle_s: float) -> float:
+        """Return the local time at vehicle time ``vehicle_s``."""
+        if self.offset_s is None:
+            return vehicle_s
+        return (vehicle_s - self.offset_s) / self.rate
+
+
+class VehicleClock:
+    """A clock that follows the vehicle's time (SITL lockstep), never running backwards."""
+
+    def __init__(self, model: VehicleTimeModel, local: MonotonicClock | None = None) -> None:
+        self.model = model
+        self.local = local or MonotonicClock()
+        self._last = -math.inf
+
+    def now(self) -> float:
+        """Return the vehicle's current time, s (monotonic even when the fit moves)."""
+        t = max(self.model.to_vehicle(self.local.now()), self._last)
+        self._last = t
+        return t
+
+    async def sleep_until(self, t_s: float) -> None:
+        """Return at vehicle time ``t_s``."""
+        while self.now() < t_s:
+            await self.local.sleep_until(self.model.to_local(t_s))
