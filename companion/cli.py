@@ -19,6 +19,8 @@ from companion.errors import CompanionError, ConfigError
 COMMAND_MODULES = (
     "companion.commands.sim",
     "companion.commands.config_cmd",
+    "companion.commands.plan",
+    "companion.commands.mission",
 )
 
 

@@ -38,6 +38,7 @@ CORE_MODULES = {
     "companion.estimation",
     "companion.control",
     "companion.executive",
+    "companion.errors",  # exceptions only: imports nothing
 }
 FORBIDDEN_AT_RUNTIME = [
     "asyncio",

@@ -16,6 +16,7 @@ import msgspec
 from companion.config import Positive, Section, Vec3, VehicleConfig, decode, read_yaml
 from companion.dynamics import ConstantWind, GustyWind, WindField, no_wind
 from companion.errors import ConfigError
+from companion.missions import Mission, decode_mission, load_and_plan, plan_mission
 from companion.planning.reference import HoverReference, ReferenceTrajectory, StepReference
 
 
@@ -37,7 +38,24 @@ class StepSpec(Section, frozen=True, tag_field="kind", tag="step"):
     yaw_deg: float = 0.0
 
 
-ReferenceSpec = HoverSpec | StepSpec
+class RouteSpec(Section, frozen=True, tag_field="kind", tag="route"):
+    """Fly a mission: a mission file (relative to the scenario file's directory, else configs/missions/) or an
+    inline mission, with ``set`` overrides of its keys (``key=value``, e.g. ``speed_m_s=1.0``)."""
+
+    mission: str | Mission
+    set: list[str] = msgspec.field(default_factory=list)
+
+    def route(self) -> ReferenceTrajectory:
+        """Return the planned route; MissionError if the mission is invalid or infeasible."""
+        if isinstance(self.mission, Mission):
+            mission = self.mission
+            if self.set:
+                mission = decode_mission(msgspec.to_builtins(mission), "inline mission", self.set)
+            return plan_mission(mission, mission_dirs()[0])
+        return load_and_plan(resolve_mission(self.mission), overrides=self.set)[1]
+
+
+ReferenceSpec = HoverSpec | StepSpec | RouteSpec
 
 
 class WindSpec(Section, frozen=True):
@@ -112,6 +130,8 @@ class Scenario(Section, frozen=True):
         ref = self.reference
         if isinstance(ref, HoverSpec):
             return HoverReference(ref.position_m, ref.duration_s, math.radians(ref.yaw_deg))
+        if isinstance(ref, RouteSpec):
+            return ref.route()
         return StepReference(ref.start_m, ref.end_m, ref.step_at_s, ref.duration_s, math.radians(ref.yaw_deg))
 
 
@@ -119,6 +139,22 @@ def scenario_dirs() -> list[Path]:
     """Return where named scenarios are looked up: the checkout's configs/, then /etc/companion."""
     repo = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
     return [repo, Path("/etc/companion/scenarios")]
+
+
+def mission_dirs() -> list[Path]:
+    """Return where mission files named by scenarios are looked up after the scenario's own directory."""
+    return [Path(__file__).resolve().parents[2] / "configs" / "missions"]
+
+
+def resolve_mission(name: str, base_dir: Path | None = None) -> Path:
+    """Return the mission file ``name``: as given if absolute, else in ``base_dir``, else in mission_dirs()."""
+    path = Path(name)
+    if path.is_absolute():
+        return path
+    for d in ([base_dir] if base_dir is not None else []) + mission_dirs():
+        if (d / path).exists():
+            return d / path
+    return path
 
 
 def available_scenarios() -> list[str]:
@@ -142,4 +178,12 @@ def load_scenario(name_or_path: str) -> Scenario:
         else:
             known = ", ".join(available_scenarios()) or "none found"
             raise ConfigError(f"scenario {name_or_path!r}: not found (known: {known})")
-    return decode(read_yaml(path), Scenario, source=str(path))
+    scenario = decode(read_yaml(path), Scenario, source=str(path))
+    ref = scenario.reference
+    if isinstance(ref, RouteSpec) and isinstance(ref.mission, str):
+        # A mission path is relative to the scenario file: pin it now, while that is known.
+        resolved = resolve_mission(ref.mission, path.resolve().parent)
+        scenario = msgspec.structs.replace(
+            scenario, reference=msgspec.structs.replace(ref, mission=str(resolved))
+        )
+    return scenario

@@ -1,0 +1,742 @@
+"""Flat routes through turning points: straight lines joined by Euler spirals, flown at constant speed V.
+
+``plan_route(points, params)`` turns the turning points into pieces (line, clothoid, arc; see
+:mod:`companion.planning.euler_spiral` for each corner's shape) and a time law (hold, optional tangential
+ramp 0 -> V, cruise at V, ramp V -> 0, hold), and returns a :class:`Route`: a
+:class:`~companion.planning.reference.ReferenceTrajectory` sampled exactly, from closed forms and the Fresnel
+integrals, with no numerical differentiation.
+
+Along a plane curve with unit tangent t(theta), normal n = t rotated +90 deg, curvature kappa, sharpness
+sigma = dkappa/ds (piecewise constant), arc length s(t) with speed s' and tangential acceleration s''
+(piecewise constant, so s''' = 0 between its switches), the Frenet-Serret formulas give
+``dt/dt = s' kappa n``, ``dn/dt = -s' kappa t``, ``dkappa/dt = s' sigma`` and hence
+
+    p'    = s' t
+    p''   = s'' t + s'^2 kappa n
+    p'''  = -s'^3 kappa^2 t + (3 s' s'' kappa + s'^3 sigma) n
+    p'''' = -(6 s'^2 s'' kappa^2 + 3 s'^4 kappa sigma) t + (3 s''^2 kappa + 6 s'^2 s'' sigma - s'^4 kappa^3) n
+
+The ramps lie on the first and last straights (kappa = 0), where p'' = s'' t and jerk and snap vanish.
+Yaw is fixed, or along the path: heading theta, rate s' kappa, acceleration s'' kappa + s'^2 sigma.
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy.special import fresnel
+
+from companion.dynamics import STANDARD_GRAVITY_M_S2
+from companion.errors import MissionError
+from companion.planning.euler_spiral import STRAIGHT_THROUGH_RAD, CornerShape, corner_shape
+from companion.planning.reference import Phase, ReferenceSample
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Deflections above this are reversals the planner refuses (the set-back grows like tan(D/2)), deg.
+MAX_DEFLECTION_DEG = 175.0
+#: Consecutive points closer than this are the same point, m.
+MIN_POINT_SEPARATION_M = 1e-6
+#: Slack allowed when a segment is exactly filled by its corners and ramps, m.
+FIT_TOLERANCE_M = 1e-9
+#: Phase codes of :class:`RouteSamples` (the same as ``companion.metrics.PHASE_CODES``).
+PHASES: tuple[Phase, Phase, Phase] = (Phase.HOLD_BEFORE, Phase.ROUTE, Phase.HOLD_AFTER)
+
+_TWO_PI = 2.0 * math.pi
+
+
+class YawMode(enum.Enum):
+    """How the yaw reference is set along a route."""
+
+    FIXED = "fixed"
+    ALONG_PATH = "along_path"
+
+
+class PieceKind(enum.Enum):
+    """The geometric primitive of one piece of the path."""
+
+    LINE = 0
+    ARC = 1
+    CLOTHOID = 2
+
+
+@dataclass(frozen=True)
+class RouteParams:
+    """How a route is flown: target speed, bounds on normal g and jerk, start/stop, altitude, yaw and holds."""
+
+    speed_m_s: float
+    #: n: the largest normal acceleration on turns, in g (paper: n_enable).
+    max_normal_g: float
+    altitude_m: float
+    #: j: the largest rate of change of the normal acceleration, m/s^3; None for no limit.
+    max_normal_jerk_m_s3: float | None = None
+    #: Tangential acceleration of the start and stop ramps, m/s^2; None or 0 for the paper's 0 -> V step.
+    accel_m_s2: float | None = None
+    hold_before_s: float = 0.0
+    hold_after_s: float = 0.0
+    yaw_mode: YawMode = YawMode.FIXED
+    #: The yaw reference with YawMode.FIXED (ENU, from east, anticlockwise), rad.
+    yaw_rad: float = 0.0
+    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
+
+    @property
+    def curvature_limit_1_m(self) -> float:
+        """Return kappa_lim = n g / V^2, 1/m."""
+        return self.max_normal_g * self.gravity_m_s2 / self.speed_m_s**2
+
+    @property
+    def sharpness_limit_1_m2(self) -> float | None:
+        """Return sigma_lim = j / V^3 (1/m^2), or None without a normal-jerk limit."""
+        j = self.max_normal_jerk_m_s3
+        return None if j is None else j / self.speed_m_s**3
+
+    @property
+    def ramped(self) -> bool:
+        """Return True when the speed ramps (otherwise it steps 0 -> V -> 0)."""
+        return self.accel_m_s2 is not None and self.accel_m_s2 > 0.0
+
+    @property
+    def ramp_distance_m(self) -> float:
+        """Return the distance each ramp takes, V^2 / (2 a) (0 for a step), m."""
+        if not self.ramped:
+            return 0.0
+        assert self.accel_m_s2 is not None
+        return self.speed_m_s**2 / (2.0 * self.accel_m_s2)
+
+    @property
+    def ramp_time_s(self) -> float:
+        """Return the time each ramp takes, V / a (0 for a step), s."""
+        if not self.ramped:
+            return 0.0
+        assert self.accel_m_s2 is not None
+        return self.speed_m_s / self.accel_m_s2
+
+
+@dataclass(frozen=True)
+class Corner:
+    """The curve planned at one turning point (ENU metres, arc lengths along the route)."""
+
+    point_index: int
+    vertex_m: tuple[float, float]
+    #: D, the angle between the incoming and outgoing lines, rad (>= 0).
+    deflection_rad: float
+    #: +1 turning left (anticlockwise), -1 turning right, 0 straight through.
+    turn: int
+    #: "pair" (two clothoids), "clothoid-arc-clothoid", or "straight" (no curve).
+    kind: str
+    setback_m: float
+    corner_cut_m: float
+    spiral_length_m: float
+    arc_length_m: float
+    peak_curvature_1_m: float
+    sharpness_1_m2: float
+    peak_normal_accel_m_s2: float
+    #: V^3 sigma: the rate of change of the normal acceleration on the clothoids, m/s^3.
+    peak_normal_jerk_m_s3: float
+    #: The largest |p'''| on the corner, V^3 sqrt(kappa_peak^4 + sigma^2), m/s^3.
+    peak_jerk_m_s3: float
+    start_s_m: float
+    mid_s_m: float
+    end_s_m: float
+
+    @property
+    def length_m(self) -> float:
+        """Return the length of the corner's curve, m."""
+        return self.end_s_m - self.start_s_m
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One primitive of the path: curvature ``kappa0 + sigma u`` for u in [0, length] from ``start_xy_m``."""
+
+    kind: PieceKind
+    start_s_m: float
+    length_m: float
+    start_xy_m: tuple[float, float]
+    #: Heading at the start (ENU, from east, unwrapped along the route), rad.
+    start_heading_rad: float
+    start_curvature_1_m: float
+    sharpness_1_m2: float
+
+
+@dataclass(frozen=True)
+class RouteSamples:
+    """A route sampled at many times: arrays of shape (N,) or (N, 3) (ENU)."""
+
+    t_s: FloatArray
+    #: Index into :data:`PHASES` (0 hold before, 1 route, 2 hold after).
+    phase: npt.NDArray[np.int8]
+    arc_length_m: FloatArray
+    speed_m_s: FloatArray
+    #: Heading of the path (ENU, unwrapped along the route), rad.
+    heading_rad: FloatArray
+    curvature_1_m: FloatArray
+    position_m: FloatArray
+    velocity_m_s: FloatArray
+    acceleration_m_s2: FloatArray
+    jerk_m_s3: FloatArray
+    snap_m_s4: FloatArray
+    yaw_rad: FloatArray
+    yaw_rate_rad_s: FloatArray
+    yaw_accel_rad_s2: FloatArray
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def _fmt_xy(p: FloatArray | tuple[float, float]) -> str:
+    return f"({float(p[0]):.4g}, {float(p[1]):.4g})"
+
+
+# --- the time law ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _TimeLaw:
+    """Arc length s(t) of the target: hold, ramp up, cruise, ramp down, hold."""
+
+    hold_before_s: float
+    move_s: float
+    ramp_s: float
+    accel_m_s2: float
+    speed_m_s: float
+    length_m: float
+
+    def scalar(self, t: float) -> tuple[int, float, float, float]:
+        """Return (phase code, s, s', s'') at time t."""
+        tau = t - self.hold_before_s
+        if tau < 0.0:
+            return 0, 0.0, 0.0, 0.0
+        if tau >= self.move_s:
+            return 2, self.length_m, 0.0, 0.0
+        a, V, tr = self.accel_m_s2, self.speed_m_s, self.ramp_s
+        if tau < tr:
+            return 1, 0.5 * a * tau * tau, a * tau, a
+        r = self.move_s - tau
+        if r < tr:
+            return 1, self.length_m - 0.5 * a * r * r, a * r, -a
+        return 1, 0.5 * V * tr + V * (tau - tr), V, 0.0
+
+    def vector(
+        self, t: FloatArray
+    ) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray]:
+        """Return (phase codes, s, s', s'') at each time of ``t``."""
+        tau = t - self.hold_before_s
+        a, V, tr, L = self.accel_m_s2, self.speed_m_s, self.ramp_s, self.length_m
+        r = self.move_s - tau
+        before, after = tau < 0.0, tau >= self.move_s
+        up = ~before & (tau < tr)
+        down = ~after & ~up & (r < tr) & ~before
+        s = 0.5 * V * tr + V * (tau - tr)
+        sd = np.full_like(tau, V)
+        sdd = np.zeros_like(tau)
+        s = np.where(up, 0.5 * a * tau * tau, s)
+        sd = np.where(up, a * tau, sd)
+        sdd = np.where(up, a, sdd)
+        s = np.where(down, L - 0.5 * a * r * r, s)
+        sd = np.where(down, a * r, sd)
+        sdd = np.where(down, -a, sdd)
+        s = np.where(before, 0.0, np.where(after, L, s))
+        moving = ~before & ~after
+        sd = np.where(moving, sd, 0.0)
+        sdd = np.where(moving, sdd, 0.0)
+        phase = np.where(before, 0, np.where(after, 2, 1)).astype(np.int8)
+        return phase, s, sd, sdd
+
+
+# --- the route ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Route:
+    """A planned flat route: pieces, corners and a time law; samples it exactly at any time.
+
+    Time starts at 0 at the beginning of the hold before; ``duration_s`` includes both holds.
+    """
+
+    params: RouteParams
+    #: The turning points, (N, 2) ENU m.
+    points_m: FloatArray
+    corners: tuple[Corner, ...]
+    pieces: tuple[Piece, ...]
+    length_m: float
+    #: Time from leaving the first point to stopping at the last, s: length / V + V / a (ramps) or length / V.
+    move_s: float
+    duration_s: float
+    _law: _TimeLaw = field(repr=False)
+    _arrays: dict[str, FloatArray] = field(repr=False)
+    _starts: list[float] = field(repr=False)
+
+    # -- geometry at arc length --
+
+    def _piece_index(self, s: FloatArray) -> npt.NDArray[np.intp]:
+        idx = np.searchsorted(self._arrays["s0"], s, side="right") - 1
+        return np.clip(idx, 0, len(self.pieces) - 1)
+
+    def geometry_at(self, s_m: npt.ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Return (xy (N, 2) m, heading rad, curvature 1/m, sharpness 1/m^2) at arc lengths ``s_m`` (N,)."""
+        s = np.clip(np.atleast_1d(np.asarray(s_m, dtype=np.float64)), 0.0, self.length_m)
+        A = self._arrays
+        i = self._piece_index(s)
+        u = np.clip(s - A["s0"][i], 0.0, A["length"][i])
+        th0, k0, sg, kind = A["th0"][i], A["k0"][i], A["sg"][i], A["kind"][i]
+        heading = th0 + k0 * u + 0.5 * sg * u * u
+        kappa = k0 + sg * u
+        x = A["x0"][i] + u * A["c0"][i]
+        y = A["y0"][i] + u * A["s0dir"][i]
+        arc = kind == PieceKind.ARC.value
+        if np.any(arc):
+            ua, ka, ta = u[arc], k0[arc], th0[arc]
+            half = 0.5 * ka * ua
+            chord = 2.0 * np.sin(half) / ka
+            x[arc] = A["x0"][i[arc]] + chord * np.cos(ta + half)
+            y[arc] = A["y0"][i[arc]] + chord * np.sin(ta + half)
+        clo = kind == PieceKind.CLOTHOID.value
+        if np.any(clo):
+            ic = i[clo]
+            a, sgn = A["a"][ic], A["sgn"][ic]
+            S, C = fresnel((u[clo] + A["w0"][ic]) / a)
+            dx, dy = a * C - A["F0x"][ic], sgn * a * S - A["F0y"][ic]
+            cphi, sphi = A["cphi"][ic], A["sphi"][ic]
+            x[clo] = A["x0"][ic] + cphi * dx - sphi * dy
+            y[clo] = A["y0"][ic] + sphi * dx + cphi * dy
+        return np.stack([x, y], axis=1), heading, kappa, sg
+
+    def _geometry_scalar(self, s: float) -> tuple[float, float, float, float, float]:
+        """Return (x, y, heading, kappa, sigma) at arc length s (already clamped)."""
+        j = max(0, min(bisect.bisect_right(self._starts, s) - 1, len(self.pieces) - 1))
+        A = self._arrays
+        u = min(max(s - float(A["s0"][j]), 0.0), float(A["length"][j]))
+        th0, k0, sg = float(A["th0"][j]), float(A["k0"][j]), float(A["sg"][j])
+        x0, y0 = float(A["x0"][j]), float(A["y0"][j])
+        kind = int(A["kind"][j])
+        if kind == PieceKind.LINE.value:
+            x, y = x0 + u * float(A["c0"][j]), y0 + u * float(A["s0dir"][j])
+        elif kind == PieceKind.ARC.value:
+            half = 0.5 * k0 * u
+            chord = 2.0 * math.sin(half) / k0
+            x, y = x0 + chord * math.cos(th0 + half), y0 + chord * math.sin(th0 + half)
+        else:
+            a, sgn = float(A["a"][j]), float(A["sgn"][j])
+            S, C = fresnel((u + float(A["w0"][j])) / a)
+            dx, dy = a * float(C) - float(A["F0x"][j]), sgn * a * float(S) - float(A["F0y"][j])
+            cphi, sphi = float(A["cphi"][j]), float(A["sphi"][j])
+            x, y = x0 + cphi * dx - sphi * dy, y0 + sphi * dx + cphi * dy
+        return x, y, th0 + k0 * u + 0.5 * sg * u * u, k0 + sg * u, sg
+
+    # -- sampling in time --
+
+    def sample(self, t_s: float) -> ReferenceSample:
+        """Return the target at ``t_s`` (clamped to [0, duration_s]): p, v, a, jerk, snap (ENU) and yaw."""
+        t = min(max(float(t_s), 0.0), self.duration_s)
+        code, s, v, acc = self._law.scalar(t)
+        x, y, th, k, sg = self._geometry_scalar(s)
+        ct, st = math.cos(th), math.sin(th)
+        vT, aT, aN, jT, jN, sT, sN = _frenet(k, sg, v, acc)
+        z = self.params.altitude_m
+        if self.params.yaw_mode is YawMode.ALONG_PATH:
+            yaw, yaw_rate, yaw_accel = _wrap(th), v * k, acc * k + v * v * sg
+        else:
+            yaw, yaw_rate, yaw_accel = self.params.yaw_rad, 0.0, 0.0
+        return ReferenceSample(
+            t_s=t,
+            position_m=np.array([x, y, z]),
+            velocity_m_s=np.array([vT * ct, vT * st, 0.0]),
+            acceleration_m_s2=np.array([aT * ct - aN * st, aT * st + aN * ct, 0.0]),
+            jerk_m_s3=np.array([jT * ct - jN * st, jT * st + jN * ct, 0.0]),
+            snap_m_s4=np.array([sT * ct - sN * st, sT * st + sN * ct, 0.0]),
+            yaw_rad=yaw,
+            yaw_rate_rad_s=yaw_rate,
+            yaw_accel_rad_s2=yaw_accel,
+            phase=PHASES[code],
+        )
+
+    def sample_many(self, t_s: npt.ArrayLike) -> RouteSamples:
+        """Return the route sampled at each time of ``t_s`` (shape (N,), clamped to [0, duration_s])."""
+        t = np.clip(np.atleast_1d(np.asarray(t_s, dtype=np.float64)), 0.0, self.duration_s)
+        phase, s, v, acc = self._law.vector(t)
+        xy, th, k, sg = self.geometry_at(s)
+        ct, st = np.cos(th), np.sin(th)
+        vT, aT, aN, jT, jN, sT, sN = _frenet(k, sg, v, acc)
+        n = len(t)
+        zeros = np.zeros(n)
+
+        def world(T: FloatArray, N: FloatArray) -> FloatArray:
+            return np.stack([T * ct - N * st, T * st + N * ct, zeros], axis=1)
+
+        if self.params.yaw_mode is YawMode.ALONG_PATH:
+            yaw = (th + np.pi) % _TWO_PI - np.pi
+            yaw_rate, yaw_accel = v * k, acc * k + v * v * sg
+        else:
+            yaw, yaw_rate, yaw_accel = np.full(n, self.params.yaw_rad), zeros.copy(), zeros.copy()
+        return RouteSamples(
+            t_s=t,
+            phase=phase,
+            arc_length_m=s,
+            speed_m_s=v,
+            heading_rad=th,
+            curvature_1_m=k,
+            position_m=np.stack([xy[:, 0], xy[:, 1], np.full(n, self.params.altitude_m)], axis=1),
+            velocity_m_s=world(vT, zeros),
+            acceleration_m_s2=world(aT, aN),
+            jerk_m_s3=world(jT, jN),
+            snap_m_s4=world(sT, sN),
+            yaw_rad=yaw,
+            yaw_rate_rad_s=yaw_rate,
+            yaw_accel_rad_s2=yaw_accel,
+        )
+
+    def time_at_arc_length(self, s_m: float) -> float:
+        """Return the first time (s) at which the target is at arc length ``s_m`` along the route."""
+        law = self._law
+        s = min(max(s_m, 0.0), self.length_m)
+        a, V, tr = law.accel_m_s2, law.speed_m_s, law.ramp_s
+        d_r = 0.5 * V * tr
+        if tr > 0.0 and s < d_r:
+            tau = math.sqrt(2.0 * s / a)
+        elif tr > 0.0 and s > self.length_m - d_r:
+            tau = law.move_s - math.sqrt(2.0 * (self.length_m - s) / a)
+        else:
+            tau = tr + (s - d_r) / V
+        return law.hold_before_s + tau
+
+
+_Num = float | FloatArray
+
+
+def _frenet(k: _Num, sg: _Num, v: _Num, a: _Num) -> tuple[_Num, _Num, _Num, _Num, _Num, _Num, _Num]:
+    """Return tangential/normal parts (vT, aT, aN, jT, jN, snapT, snapN) of the derivatives of p (module doc)."""
+    v2 = v * v
+    v3 = v2 * v
+    v4 = v2 * v2
+    kk = k * k
+    return (
+        v,
+        a,
+        v2 * k,
+        -v3 * kk,
+        3.0 * v * a * k + v3 * sg,
+        -6.0 * v2 * a * kk - 3.0 * v4 * k * sg,
+        3.0 * a * a * k + 6.0 * v2 * a * sg - v4 * kk * k,
+    )
+
+
+# --- planning ----------------------------------------------------------------------------------------
+
+
+def _check_params(params: RouteParams) -> None:
+    """Raise MissionError for non-finite or out-of-range flight parameters."""
+    checks: list[tuple[str, float | None, bool]] = [
+        ("speed_m_s", params.speed_m_s, True),
+        ("max_normal_g", params.max_normal_g, True),
+        ("max_normal_jerk_m_s3", params.max_normal_jerk_m_s3, True),
+        ("gravity_m_s2", params.gravity_m_s2, True),
+        ("accel_m_s2", params.accel_m_s2, False),
+        ("hold_before_s", params.hold_before_s, False),
+        ("hold_after_s", params.hold_after_s, False),
+    ]
+    for name, value, strictly in checks:
+        if value is None:
+            continue
+        if not math.isfinite(value):
+            raise MissionError(f"{name}: must be a finite number, got {value}")
+        if (strictly and value <= 0.0) or value < 0.0:
+            raise MissionError(f"{name}: must be {'> 0' if strictly else '>= 0'}, got {value:g}")
+    for name, value in (("altitude_m", params.altitude_m), ("yaw_rad", params.yaw_rad)):
+        if not math.isfinite(value):
+            raise MissionError(f"{name}: must be a finite number, got {value}")
+
+
+def _check_points(points: FloatArray) -> None:
+    """Raise MissionError for too few, non-finite or repeated consecutive points."""
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise MissionError(f"points: expected a list of [x, y] pairs, got an array of shape {points.shape}")
+    if len(points) < 2:
+        raise MissionError(f"points: a route needs at least 2 points, got {len(points)}")
+    bad = np.nonzero(~np.all(np.isfinite(points), axis=1))[0]
+    if len(bad):
+        i = int(bad[0])
+        raise MissionError(f"points[{i}]: must be finite numbers, got {_fmt_xy(points[i])}")
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    same = np.nonzero(gaps < MIN_POINT_SEPARATION_M)[0]
+    if len(same):
+        i = int(same[0])
+        raise MissionError(
+            f"points[{i + 1}] {_fmt_xy(points[i + 1])} repeats points[{i}]: consecutive points must be at "
+            f"least {MIN_POINT_SEPARATION_M:g} m apart"
+        )
+
+
+def _shapes(deflection: FloatArray, speed: float, normal_g: float, params: RouteParams) -> CornerShape:
+    V = speed
+    kappa_lim = normal_g * params.gravity_m_s2 / (V * V)
+    j = params.max_normal_jerk_m_s3
+    return corner_shape(deflection, kappa_lim, None if j is None else j / V**3)
+
+
+def _largest(fits: Callable[[float], bool], lo: float, hi: float) -> float:
+    """Return the largest x in [lo, hi] with fits(x), for fits true at lo and monotone (bisection)."""
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if fits(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _segment_problem(
+    i: int,
+    points: FloatArray,
+    seg_len: FloatArray,
+    deflection: FloatArray,
+    shape: CornerShape,
+    params: RouteParams,
+) -> str | None:
+    """Return why segment i (points[i] -> points[i+1]) cannot hold its corners and ramps, or None if it can."""
+    last = len(points) - 2
+    length = float(seg_len[i])
+    # Corner c (at points[c], 1 <= c <= N-2) is entry c - 1 of the corner arrays.
+    ends = [c for c in (i, i + 1) if 1 <= c <= last]
+
+    def need(speed: float, normal_g: float, accel: float | None) -> float:
+        sh = _shapes(deflection, speed, normal_g, params) if ends else None
+        total = sum(float(sh.setback_m[c - 1]) for c in ends) if sh is not None else 0.0
+        if accel is not None and accel > 0.0:
+            total += (int(i == 0) + int(i == last)) * speed * speed / (2.0 * accel)
+        return total
+
+    V, n, acc = params.speed_m_s, params.max_normal_g, params.accel_m_s2
+    needed = sum(float(shape.setback_m[c - 1]) for c in ends) + (int(i == 0) + int(i == last)) * (
+        params.ramp_distance_m
+    )
+    if needed <= length + FIT_TOLERANCE_M:
+        return None
+    parts = [f"corner at points[{c}] sets back {float(shape.setback_m[c - 1]):.4g} m" for c in ends]
+    if params.ramped and i == 0:
+        parts.append(f"start ramp {params.ramp_distance_m:.4g} m")
+    if params.ramped and i == last:
+        parts.append(f"stop ramp {params.ramp_distance_m:.4g} m")
+    hints = []
+    v_max = _largest(lambda v: need(v, n, acc) <= length, 0.0, V)
+    hints.append(f"speed_m_s <= {v_max:.4g}")
+    if ends:
+        g_top = 100.0
+        if need(V, g_top, acc) <= length:
+            g_min = 1.0 / _largest(lambda inv: need(V, 1.0 / inv, acc) <= length, 1.0 / g_top, 1.0 / n)
+            hints.append(f"max_normal_g >= {g_min:.4g}")
+        else:
+            hints.append("no max_normal_g fits at this speed")
+    if params.ramped and i in (0, last):
+        room = length - need(V, n, None)
+        ramps = int(i == 0) + int(i == last)
+        if room > 0.0:
+            hints.append(f"accel_m_s2 >= {ramps * V * V / (2.0 * room):.4g}")
+    hints.append(f"a segment of at least {needed:.4g} m")
+    return (
+        f"segment points[{i}] {_fmt_xy(points[i])} -> points[{i + 1}] {_fmt_xy(points[i + 1])} is "
+        f"{length:.4g} m long but needs {needed:.4g} m ({', '.join(parts)}); it would fit with "
+        + ", or ".join(hints)
+    )
+
+
+def plan_route(points_m: npt.ArrayLike, params: RouteParams) -> Route:
+    """Return the route through ``points_m`` ((N, 2) ENU m, N >= 2) flown with ``params``.
+
+    Raises MissionError naming the point, corner or segment and what would fit when the route is infeasible:
+    too few, non-finite or repeated points, a reversal (deflection above MAX_DEFLECTION_DEG), segments too
+    short for the set-backs of their corners and the ramps, or flight parameters <= 0.
+    """
+    _check_params(params)
+    P = np.array(points_m, dtype=np.float64)
+    if P.ndim == 1 and P.size == 0:
+        P = P.reshape(0, 2)
+    _check_points(P)
+    seg = np.diff(P, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    d = seg / seg_len[:, None]
+    cross = d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0]
+    dot = np.einsum("ij,ij->i", d[:-1], d[1:])
+    signed = np.arctan2(cross, dot)  # signed deflection at points[1..N-2]
+    deflection = np.abs(signed)
+    too_sharp = np.nonzero(deflection > math.radians(MAX_DEFLECTION_DEG))[0]
+    if len(too_sharp):
+        c = int(too_sharp[0]) + 1
+        raise MissionError(
+            f"corner at points[{c}] {_fmt_xy(P[c])}: deflection {math.degrees(deflection[c - 1]):.1f} deg is a "
+            f"reversal; at most {MAX_DEFLECTION_DEG:g} deg can be planned (add a point beside it to turn in "
+            "two corners)"
+        )
+    shape = _shapes(deflection, params.speed_m_s, params.max_normal_g, params)
+    problems = [
+        p
+        for i in range(len(seg_len))
+        if (p := _segment_problem(i, P, seg_len, deflection, shape, params)) is not None
+    ]
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise MissionError("; ".join(problems[:3]) + more)
+    return _build(P, d, seg_len, signed, shape, params)
+
+
+def _build(
+    P: FloatArray,
+    d: FloatArray,
+    seg_len: FloatArray,
+    signed: FloatArray,
+    shape: CornerShape,
+    params: RouteParams,
+) -> Route:
+    """Return the Route from feasible, checked geometry."""
+    V = params.speed_m_s
+    n_seg = len(seg_len)
+    setback = np.concatenate([[0.0], shape.setback_m, [0.0]])  # per point
+    pieces: list[Piece] = []
+    corners: list[Corner] = []
+    s = 0.0
+    heading = math.atan2(d[0, 1], d[0, 0])
+    for i in range(n_seg):
+        if i > 0:
+            heading = _unwrap_near(math.atan2(d[i, 1], d[i, 0]), heading)
+        start = P[i] + setback[i] * d[i]
+        line_len = float(seg_len[i] - setback[i] - setback[i + 1])
+        if line_len > 0.0:
+            pieces.append(Piece(PieceKind.LINE, s, line_len, (float(start[0]), float(start[1])), heading, 0.0, 0.0))
+            s += max(line_len, 0.0)
+        if i + 1 > n_seg - 1:
+            break
+        c = i  # corner at points[i + 1]
+        D = float(shape.deflection_rad[c])
+        turn = 0 if D == 0.0 else (1 if signed[c] > 0 else -1)
+        Ls, La = float(shape.spiral_length_m[c]), float(shape.arc_length_m[c])
+        kp, sg = float(shape.peak_curvature_1_m[c]), float(shape.sharpness_1_m2[c])
+        vertex = P[i + 1]
+        c_start = s
+        if turn != 0:
+            entry = vertex - setback[i + 1] * d[i]
+            xs, ys = float(shape.spiral_end_x_m[c]), float(shape.spiral_end_y_m[c])
+            ch, sh = math.cos(heading), math.sin(heading)
+            pieces.append(
+                Piece(PieceKind.CLOTHOID, s, Ls, (float(entry[0]), float(entry[1])), heading, 0.0, turn * sg)
+            )
+            # End of the entry clothoid: its local end point, mirrored for a right turn, rotated to the heading.
+            ax, ay = float(entry[0]) + ch * xs - sh * turn * ys, float(entry[1]) + sh * xs + ch * turn * ys
+            th = heading + turn * 0.5 * kp * Ls
+            s += Ls
+            if La > 0.0:
+                pieces.append(Piece(PieceKind.ARC, s, La, (ax, ay), th, turn * kp, 0.0))
+                half = 0.5 * kp * La
+                chord = 2.0 * math.sin(half) / kp
+                ax, ay = ax + chord * math.cos(th + turn * half), ay + chord * math.sin(th + turn * half)
+                th += turn * kp * La
+                s += La
+            pieces.append(Piece(PieceKind.CLOTHOID, s, Ls, (ax, ay), th, turn * kp, -turn * sg))
+            s += Ls
+        jerk_n = V**3 * sg
+        corners.append(
+            Corner(
+                point_index=i + 1,
+                vertex_m=(float(vertex[0]), float(vertex[1])),
+                deflection_rad=D,
+                turn=turn,
+                kind="straight" if turn == 0 else ("clothoid-arc-clothoid" if La > 0.0 else "pair"),
+                setback_m=float(setback[i + 1]),
+                corner_cut_m=float(shape.corner_cut_m[c]),
+                spiral_length_m=Ls,
+                arc_length_m=La,
+                peak_curvature_1_m=kp,
+                sharpness_1_m2=sg,
+                peak_normal_accel_m_s2=V * V * kp,
+                peak_normal_jerk_m_s3=jerk_n,
+                peak_jerk_m_s3=V**3 * math.sqrt(kp**4 + sg * sg),
+                start_s_m=c_start,
+                mid_s_m=0.5 * (c_start + s),
+                end_s_m=s,
+            )
+        )
+    if not pieces:  # cannot happen for checked points, kept for the invariant "at least one piece"
+        pieces.append(Piece(PieceKind.LINE, 0.0, 0.0, (float(P[0, 0]), float(P[0, 1])), heading, 0.0, 0.0))
+    length = s
+    ramp_s = params.ramp_time_s
+    move_s = length / V + ramp_s  # two ramps each cost half their time over cruising at V
+    law = _TimeLaw(
+        hold_before_s=params.hold_before_s,
+        move_s=move_s,
+        ramp_s=ramp_s,
+        accel_m_s2=params.accel_m_s2 if params.ramped and params.accel_m_s2 is not None else 0.0,
+        speed_m_s=V,
+        length_m=length,
+    )
+    return Route(
+        params=params,
+        points_m=P,
+        corners=tuple(corners),
+        pieces=tuple(pieces),
+        length_m=length,
+        move_s=move_s,
+        duration_s=params.hold_before_s + move_s + params.hold_after_s,
+        _law=law,
+        _arrays=_piece_arrays(pieces),
+        _starts=[p.start_s_m for p in pieces],
+    )
+
+
+def _unwrap_near(angle: float, reference: float) -> float:
+    """Return ``angle`` + 2 pi k closest to ``reference``."""
+    return angle + _TWO_PI * round((reference - angle) / _TWO_PI)
+
+
+def _piece_arrays(pieces: list[Piece]) -> dict[str, FloatArray]:
+    """Return the per-piece constants of the evaluation kernels as arrays (clothoids in standard form).
+
+    A clothoid with curvature ``k0 + sg u`` is the standard one ``exp(i sg w^2 / 2)`` with ``w = u + k0/sg``,
+    rotated by ``phi = th0 - k0^2 / (2 sg)``: ``p(u) = p0 + R(phi) (F(u + w0) - F(w0))``,
+    ``F(w) = a (C(w/a), sign(sg) S(w/a))``, ``a = sqrt(pi / |sg|)``.
+    """
+    n = len(pieces)
+    A = {
+        name: np.zeros(n)
+        for name in (
+            "s0", "length", "x0", "y0", "th0", "k0", "sg", "kind", "c0", "s0dir",
+            "a", "sgn", "w0", "F0x", "F0y", "cphi", "sphi",
+        )
+    }  # fmt: skip
+    for j, p in enumerate(pieces):
+        A["s0"][j], A["length"][j] = p.start_s_m, p.length_m
+        A["x0"][j], A["y0"][j] = p.start_xy_m
+        A["th0"][j], A["k0"][j], A["sg"][j] = p.start_heading_rad, p.start_curvature_1_m, p.sharpness_1_m2
+        A["kind"][j] = p.kind.value
+        A["c0"][j], A["s0dir"][j] = math.cos(p.start_heading_rad), math.sin(p.start_heading_rad)
+        if p.kind is PieceKind.CLOTHOID:
+            sg, k0 = p.sharpness_1_m2, p.start_curvature_1_m
+            a = math.sqrt(math.pi / abs(sg))
+            sgn = math.copysign(1.0, sg)
+            w0 = k0 / sg
+            S0, C0 = fresnel(w0 / a)
+            phi = p.start_heading_rad - k0 * k0 / (2.0 * sg)
+            A["a"][j], A["sgn"][j], A["w0"][j] = a, sgn, w0
+            A["F0x"][j], A["F0y"][j] = a * float(C0), sgn * a * float(S0)
+            A["cphi"][j], A["sphi"][j] = math.cos(phi), math.sin(phi)
+    return A
+
+
+__all__ = [
+    "MAX_DEFLECTION_DEG",
+    "PHASES",
+    "STRAIGHT_THROUGH_RAD",
+    "Corner",
+    "Piece",
+    "PieceKind",
+    "Route",
+    "RouteParams",
+    "RouteSamples",
+    "YawMode",
+    "plan_route",
+]
