@@ -14,7 +14,7 @@ A mission file (``configs/missions/*.yaml``), version 1::
     hold_before_s: 3.0          # hold at the first point before moving, s
     hold_after_s: 3.0           # hold at the last point after stopping, s
     yaw: fixed                  # fixed (yaw_deg) | along_path (heading of the path)
-    yaw_deg: 0.0                # the fixed yaw, deg (ENU: from east, anticlockwise; NED: from north, clockwise)
+    yaw_deg: 0.0                # fixed yaw, deg (ENU: from east, anticlockwise; NED: from north, clockwise)
     points: [[0, 0], [2, 0], [2, 2], [0, 2], [0, 0]]   # turning points, m (or qgc_plan, not both)
     qgc_plan: hall.plan         # QGroundControl plan whose NAV_WAYPOINT items are the points
     origin: {lat_deg: 47.39, lon_deg: 8.54, alt_m: 488.0}   # the local origin for qgc_plan (WGS-84)
@@ -162,7 +162,7 @@ def load_mission(path: Path, overrides: Sequence[str] = ()) -> Mission:
 
 
 def read_qgc_plan(path: Path, origin: Origin) -> FloatArray:
-    """Return the NAV_WAYPOINT items of a QGroundControl ``.plan`` as (N, 2) local ENU points about ``origin``."""
+    """Return the NAV_WAYPOINT items of a QGroundControl ``.plan`` as (N, 2) local ENU m about ``origin``."""
     try:
         plan = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -170,7 +170,9 @@ def read_qgc_plan(path: Path, origin: Origin) -> FloatArray:
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionError(f"{path}: cannot read: {exc}") from None
     except json.JSONDecodeError as exc:
-        raise MissionError(f"{path}: not a QGroundControl plan (invalid JSON: {exc.msg}, line {exc.lineno})")
+        raise MissionError(
+            f"{path}: not a QGroundControl plan (invalid JSON: {exc.msg}, line {exc.lineno})"
+        ) from None
     items = plan.get("mission", {}).get("items") if isinstance(plan, dict) else None
     if not isinstance(items, list):
         raise MissionError(f"{path}: not a QGroundControl plan (no mission.items list)")
@@ -200,13 +202,18 @@ def read_qgc_plan(path: Path, origin: Origin) -> FloatArray:
     if not lat:
         raise MissionError(f"{path}: no NAV_WAYPOINT (MAV_CMD 16) items")
     e, n, _ = pymap3d.geodetic2enu(
-        np.array(lat), np.array(lon), np.full(len(lat), origin.alt_m), origin.lat_deg, origin.lon_deg, origin.alt_m
+        np.array(lat),
+        np.array(lon),
+        np.full(len(lat), origin.alt_m),
+        origin.lat_deg,
+        origin.lon_deg,
+        origin.alt_m,
     )
     return np.stack([np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)], axis=1)
 
 
 def write_qgc_plan(path: Path, points_enu_m: npt.ArrayLike, origin: Origin, altitude_m: float) -> None:
-    """Write ENU points as a QGroundControl ``.plan`` of NAV_WAYPOINT items (relative altitude) about ``origin``."""
+    """Write ENU points (m) as a QGroundControl ``.plan`` of NAV_WAYPOINT items about ``origin``."""
     P = np.asarray(points_enu_m, dtype=np.float64)
     lat, lon, _ = pymap3d.enu2geodetic(
         P[:, 0], P[:, 1], np.zeros(len(P)), origin.lat_deg, origin.lon_deg, origin.alt_m
@@ -247,8 +254,8 @@ def mission_points_enu(mission: Mission, base_dir: Path, origin: Origin | None =
         where = origin or mission.origin
         if where is None:
             raise MissionError(
-                f"qgc_plan {mission.qgc_plan}: needs a local origin (origin: {{lat_deg, lon_deg, alt_m}} in the "
-                "mission, or --origin LAT,LON,ALT)"
+                f"qgc_plan {mission.qgc_plan}: needs a local origin (origin: {{lat_deg, lon_deg, alt_m}} in "
+                "the mission, or --origin LAT,LON,ALT)"
             )
         plan_path = Path(mission.qgc_plan)
         return read_qgc_plan(plan_path if plan_path.is_absolute() else base_dir / plan_path, where)
@@ -289,7 +296,7 @@ def check_geofence(mission: Mission, points_enu_m: FloatArray) -> None:
 
 
 def plan_mission(mission: Mission, base_dir: Path, origin: Origin | None = None) -> Route:
-    """Return the planned route of a validated mission; MissionError if it is infeasible or leaves the fence."""
+    """Return the planned route of a validated mission; MissionError if infeasible or outside the fence."""
     points = mission_points_enu(mission, base_dir, origin)
     check_geofence(mission, points)
     return plan_route(points, mission.route_params())

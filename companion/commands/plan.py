@@ -1,4 +1,4 @@
-"""``companion plan FILE``: plan a mission offline; print its corners and totals, optionally write the reference."""
+"""``companion plan FILE``: plan a mission offline, print its corners and totals, write the reference."""
 
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "plan",
         parents=[common],
         help="plan a mission offline and print its corners, length and duration",
-        description="Plan a mission file (configs/missions/) into straight lines and Euler spirals. Prints per "
-        "corner the deflection, set-back T, corner cut E, peak curvature, peak normal acceleration and "
+        description="Plan a mission file (configs/missions/) into straight lines and Euler spirals. Prints "
+        "per corner the deflection, set-back T, corner cut E, peak curvature, peak normal acceleration and "
         "jerk, and the route's length and duration.",
     )
     p.add_argument("file", type=Path, metavar="FILE", help="mission file (YAML)")

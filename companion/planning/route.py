@@ -68,7 +68,7 @@ class PieceKind(enum.Enum):
 
 @dataclass(frozen=True)
 class RouteParams:
-    """How a route is flown: target speed, bounds on normal g and jerk, start/stop, altitude, yaw and holds."""
+    """How a route is flown: speed, bounds on normal g and jerk, start and stop, altitude, yaw, holds."""
 
     speed_m_s: float
     #: n: the largest normal acceleration on turns, in g (paper: n_enable).
@@ -211,27 +211,28 @@ class _TimeLaw:
 
     def scalar(self, t: float) -> tuple[int, float, float, float]:
         """Return (phase code, s, s', s'') at time t."""
-        tau = t - self.hold_before_s
-        if tau < 0.0:
+        # Phases are decided on t itself (not t - hold) so that t == end is after the route, exactly.
+        end = self.hold_before_s + self.move_s
+        if t < self.hold_before_s:
             return 0, 0.0, 0.0, 0.0
-        if tau >= self.move_s:
+        if t >= end:
             return 2, self.length_m, 0.0, 0.0
+        tau = t - self.hold_before_s
         a, V, tr = self.accel_m_s2, self.speed_m_s, self.ramp_s
         if tau < tr:
             return 1, 0.5 * a * tau * tau, a * tau, a
-        r = self.move_s - tau
+        r = end - t
         if r < tr:
             return 1, self.length_m - 0.5 * a * r * r, a * r, -a
         return 1, 0.5 * V * tr + V * (tau - tr), V, 0.0
 
-    def vector(
-        self, t: FloatArray
-    ) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray]:
+    def vector(self, t: FloatArray) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray]:
         """Return (phase codes, s, s', s'') at each time of ``t``."""
+        end = self.hold_before_s + self.move_s
         tau = t - self.hold_before_s
         a, V, tr, L = self.accel_m_s2, self.speed_m_s, self.ramp_s, self.length_m
-        r = self.move_s - tau
-        before, after = tau < 0.0, tau >= self.move_s
+        r = end - t
+        before, after = t < self.hold_before_s, t >= end
         up = ~before & (tau < tr)
         down = ~after & ~up & (r < tr) & ~before
         s = 0.5 * V * tr + V * (tau - tr)
@@ -368,7 +369,7 @@ class Route:
         n = len(t)
         zeros = np.zeros(n)
 
-        def world(T: FloatArray, N: FloatArray) -> FloatArray:
+        def world(T: _Num, N: _Num) -> FloatArray:
             return np.stack([T * ct - N * st, T * st + N * ct, zeros], axis=1)
 
         if self.params.yaw_mode is YawMode.ALONG_PATH:
@@ -412,7 +413,7 @@ _Num = float | FloatArray
 
 
 def _frenet(k: _Num, sg: _Num, v: _Num, a: _Num) -> tuple[_Num, _Num, _Num, _Num, _Num, _Num, _Num]:
-    """Return tangential/normal parts (vT, aT, aN, jT, jN, snapT, snapN) of the derivatives of p (module doc)."""
+    """Return the tangential/normal parts (vT, aT, aN, jT, jN, snapT, snapN) of p' .. p'''' (module doc)."""
     v2 = v * v
     v3 = v2 * v
     v4 = v2 * v2
@@ -500,7 +501,7 @@ def _segment_problem(
     shape: CornerShape,
     params: RouteParams,
 ) -> str | None:
-    """Return why segment i (points[i] -> points[i+1]) cannot hold its corners and ramps, or None if it can."""
+    """Return why segment i (points[i] -> points[i+1]) cannot hold its corners and ramps, or None."""
     last = len(points) - 2
     length = float(seg_len[i])
     # Corner c (at points[c], 1 <= c <= N-2) is entry c - 1 of the corner arrays.
@@ -570,9 +571,9 @@ def plan_route(points_m: npt.ArrayLike, params: RouteParams) -> Route:
     if len(too_sharp):
         c = int(too_sharp[0]) + 1
         raise MissionError(
-            f"corner at points[{c}] {_fmt_xy(P[c])}: deflection {math.degrees(deflection[c - 1]):.1f} deg is a "
-            f"reversal; at most {MAX_DEFLECTION_DEG:g} deg can be planned (add a point beside it to turn in "
-            "two corners)"
+            f"corner at points[{c}] {_fmt_xy(P[c])}: deflection {math.degrees(deflection[c - 1]):.1f} deg "
+            f"is a reversal; at most {MAX_DEFLECTION_DEG:g} deg can be planned (add a point beside it to "
+            "turn in two corners)"
         )
     shape = _shapes(deflection, params.speed_m_s, params.max_normal_g, params)
     problems = [
@@ -608,7 +609,9 @@ def _build(
         start = P[i] + setback[i] * d[i]
         line_len = float(seg_len[i] - setback[i] - setback[i + 1])
         if line_len > 0.0:
-            pieces.append(Piece(PieceKind.LINE, s, line_len, (float(start[0]), float(start[1])), heading, 0.0, 0.0))
+            pieces.append(
+                Piece(PieceKind.LINE, s, line_len, (float(start[0]), float(start[1])), heading, 0.0, 0.0)
+            )
             s += max(line_len, 0.0)
         if i + 1 > n_seg - 1:
             break
@@ -626,7 +629,7 @@ def _build(
             pieces.append(
                 Piece(PieceKind.CLOTHOID, s, Ls, (float(entry[0]), float(entry[1])), heading, 0.0, turn * sg)
             )
-            # End of the entry clothoid: its local end point, mirrored for a right turn, rotated to the heading.
+            # End of the entry clothoid: its local end point, mirrored for a right turn, rotated.
             ax, ay = float(entry[0]) + ch * xs - sh * turn * ys, float(entry[1]) + sh * xs + ch * turn * ys
             th = heading + turn * 0.5 * kp * Ls
             s += Ls

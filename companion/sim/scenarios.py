@@ -147,7 +147,7 @@ def mission_dirs() -> list[Path]:
 
 
 def resolve_mission(name: str, base_dir: Path | None = None) -> Path:
-    """Return the mission file ``name``: as given if absolute, else in ``base_dir``, else in mission_dirs()."""
+    """Return the mission file ``name``: as given if absolute, else in ``base_dir``, else in mission_dirs."""
     path = Path(name)
     if path.is_absolute():
         return path
