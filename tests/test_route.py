@@ -169,9 +169,13 @@ def test_that_curvature_is_continuous_and_piecewise_linear_in_arc_length(route: 
             continue
         s = p.start_s_m + np.linspace(0.0, p.length_m, 9)
         _, _, k, _ = route.geometry_at(s)
-        assert np.all(np.abs(np.diff(k, 2)) < 1e-9 * max(1.0, float(np.max(np.abs(k)))))
+        # u = s - s0 carries the rounding of s: sigma * ulp(s) of curvature noise on very sharp clothoids.
+        noise = 8 * abs(p.sharpness_1_m2) * float(np.spacing(s[-1]))
+        assert np.all(np.abs(np.diff(k, 2)) < 1e-9 * max(1.0, float(np.max(np.abs(k)))) + noise)
         slope = np.diff(k) / np.diff(s)
-        np.testing.assert_allclose(slope, p.sharpness_1_m2, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            slope, p.sharpness_1_m2, rtol=1e-6, atol=1e-6 + noise / float(np.min(np.diff(s)))
+        )
         if p.kind is PieceKind.LINE:
             assert np.all(k == 0.0)
 

@@ -227,28 +227,30 @@ class _TimeLaw:
         return 1, 0.5 * V * tr + V * (tau - tr), V, 0.0
 
     def vector(self, t: FloatArray) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray]:
-        """Return (phase codes, s, s', s'') at each time of ``t``."""
+        """Return (phase codes, s, s', s'') at each time of ``t``.
+
+        Branch-free: with ``tau1 = clip(tau, 0, tr)``, ``tau2 = clip(tau - tr, 0, move - 2 tr)`` and
+        ``tau3 = clip(tau - (move - tr), 0, tr)``, ``s = a tau1^2 / 2 + V tau2 + V tau3 - a tau3^2 / 2`` and
+        ``s' = a (tau1 - tau3)`` (V tau2 alone for the step).
+        """
         end = self.hold_before_s + self.move_s
-        tau = t - self.hold_before_s
-        a, V, tr, L = self.accel_m_s2, self.speed_m_s, self.ramp_s, self.length_m
-        r = end - t
-        before, after = t < self.hold_before_s, t >= end
-        up = ~before & (tau < tr)
-        down = ~after & ~up & (r < tr) & ~before
-        s = 0.5 * V * tr + V * (tau - tr)
-        sd = np.full_like(tau, V)
-        sdd = np.zeros_like(tau)
-        s = np.where(up, 0.5 * a * tau * tau, s)
-        sd = np.where(up, a * tau, sd)
-        sdd = np.where(up, a, sdd)
-        s = np.where(down, L - 0.5 * a * r * r, s)
-        sd = np.where(down, a * r, sd)
-        sdd = np.where(down, -a, sdd)
-        s = np.where(before, 0.0, np.where(after, L, s))
-        moving = ~before & ~after
-        sd = np.where(moving, sd, 0.0)
-        sdd = np.where(moving, sdd, 0.0)
-        phase = np.where(before, 0, np.where(after, 2, 1)).astype(np.int8)
+        a, V, tr, move = self.accel_m_s2, self.speed_m_s, self.ramp_s, self.move_s
+        after = t >= end
+        phase = (t >= self.hold_before_s).view(np.int8) + after.view(np.int8)
+        tau = np.where(after, move, t - self.hold_before_s)  # t == end is after the route, exactly
+        if tr > 0.0:
+            tau1 = np.clip(tau, 0.0, tr)
+            tau2 = np.clip(tau - tr, 0.0, move - 2.0 * tr)
+            tau3 = np.clip(tau - (move - tr), 0.0, tr)
+            s = (0.5 * a) * (tau1 * tau1 - tau3 * tau3) + V * (tau2 + tau3)
+            sd = a * (tau1 - tau3)
+            sd[after] = 0.0  # tau1 - tau3 is only nearly 0 there: tr and move - (move - tr) round apart
+            sdd = a * ((tau >= 0.0) & (tau < tr)) - a * ((tau >= move - tr) & ~after)
+        else:
+            s = V * np.clip(tau, 0.0, move)
+            sd = V * (phase == 1)
+            sdd = np.zeros_like(t)
+        s = np.where(after, self.length_m, s)
         return phase, s, sd, sdd
 
 
@@ -277,38 +279,67 @@ class Route:
 
     # -- geometry at arc length --
 
-    def _piece_index(self, s: FloatArray) -> npt.NDArray[np.intp]:
-        idx = np.searchsorted(self._arrays["s0"], s, side="right") - 1
-        return np.clip(idx, 0, len(self.pieces) - 1)
+    def _evaluate(
+        self, s: FloatArray
+    ) -> tuple[
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        npt.NDArray[np.intp],
+    ]:
+        """Return (x, y, heading, cos, sin, kappa, sigma, curved indices) at arc lengths ``s`` (clamped).
+
+        Most samples lie on lines, whose heading, cos and sin are per-piece constants: only the samples on
+        arcs and clothoids pay for trigonometry and Fresnel integrals.
+        """
+        A = self._arrays
+        i = np.searchsorted(A["s0"], s, side="right") - 1
+        np.clip(i, 0, len(self.pieces) - 1, out=i)
+        u = np.minimum(s - A["s0"][i], A["length"][i])
+        heading = A["th0"][i]
+        ct, st = A["c0"][i], A["s0dir"][i]
+        x = A["x0"][i] + u * ct
+        y = A["y0"][i] + u * st
+        kappa = np.zeros_like(s)
+        sigma = np.zeros_like(s)
+        curved = np.flatnonzero(A["kind"][i])
+        if curved.size:
+            ic, uc = i[curved], u[curved]
+            k0, sg, th0 = A["k0"][ic], A["sg"][ic], heading[curved]
+            th = th0 + k0 * uc + 0.5 * sg * uc * uc
+            heading[curved] = th
+            kappa[curved] = k0 + sg * uc
+            sigma[curved] = sg
+            ct[curved], st[curved] = np.cos(th), np.sin(th)
+            kind = A["kind"][ic]
+            arc = kind == PieceKind.ARC.value
+            if np.any(arc):
+                j, ka, ua = ic[arc], k0[arc], uc[arc]
+                half = 0.5 * ka * ua
+                chord = 2.0 * np.sin(half) / ka
+                mid = th0[arc] + half
+                x[curved[arc]] = A["x0"][j] + chord * np.cos(mid)
+                y[curved[arc]] = A["y0"][j] + chord * np.sin(mid)
+            clo = ~arc
+            if np.any(clo):
+                j = ic[clo]
+                a, sgn = A["a"][j], A["sgn"][j]
+                S, C = fresnel((uc[clo] + A["w0"][j]) / a)
+                dx, dy = a * C - A["F0x"][j], sgn * a * S - A["F0y"][j]
+                cphi, sphi = A["cphi"][j], A["sphi"][j]
+                x[curved[clo]] = A["x0"][j] + cphi * dx - sphi * dy
+                y[curved[clo]] = A["y0"][j] + sphi * dx + cphi * dy
+        return x, y, heading, ct, st, kappa, sigma, curved
 
     def geometry_at(self, s_m: npt.ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Return (xy (N, 2) m, heading rad, curvature 1/m, sharpness 1/m^2) at arc lengths ``s_m`` (N,)."""
         s = np.clip(np.atleast_1d(np.asarray(s_m, dtype=np.float64)), 0.0, self.length_m)
-        A = self._arrays
-        i = self._piece_index(s)
-        u = np.clip(s - A["s0"][i], 0.0, A["length"][i])
-        th0, k0, sg, kind = A["th0"][i], A["k0"][i], A["sg"][i], A["kind"][i]
-        heading = th0 + k0 * u + 0.5 * sg * u * u
-        kappa = k0 + sg * u
-        x = A["x0"][i] + u * A["c0"][i]
-        y = A["y0"][i] + u * A["s0dir"][i]
-        arc = kind == PieceKind.ARC.value
-        if np.any(arc):
-            ua, ka, ta = u[arc], k0[arc], th0[arc]
-            half = 0.5 * ka * ua
-            chord = 2.0 * np.sin(half) / ka
-            x[arc] = A["x0"][i[arc]] + chord * np.cos(ta + half)
-            y[arc] = A["y0"][i[arc]] + chord * np.sin(ta + half)
-        clo = kind == PieceKind.CLOTHOID.value
-        if np.any(clo):
-            ic = i[clo]
-            a, sgn = A["a"][ic], A["sgn"][ic]
-            S, C = fresnel((u[clo] + A["w0"][ic]) / a)
-            dx, dy = a * C - A["F0x"][ic], sgn * a * S - A["F0y"][ic]
-            cphi, sphi = A["cphi"][ic], A["sphi"][ic]
-            x[clo] = A["x0"][ic] + cphi * dx - sphi * dy
-            y[clo] = A["y0"][ic] + sphi * dx + cphi * dy
-        return np.stack([x, y], axis=1), heading, kappa, sg
+        x, y, heading, _, _, kappa, sigma, _ = self._evaluate(s)
+        return np.stack([x, y], axis=1), heading, kappa, sigma
 
     def _geometry_scalar(self, s: float) -> tuple[float, float, float, float, float]:
         """Return (x, y, heading, kappa, sigma) at arc length s (already clamped)."""
@@ -360,23 +391,38 @@ class Route:
         )
 
     def sample_many(self, t_s: npt.ArrayLike) -> RouteSamples:
-        """Return the route sampled at each time of ``t_s`` (shape (N,), clamped to [0, duration_s])."""
+        """Return the route sampled at each time of ``t_s`` (shape (N,), clamped to [0, duration_s]).
+
+        Fastest with sorted times (the piece lookup is a binary search per sample).
+        """
         t = np.clip(np.atleast_1d(np.asarray(t_s, dtype=np.float64)), 0.0, self.duration_s)
-        phase, s, v, acc = self._law.vector(t)
-        xy, th, k, sg = self.geometry_at(s)
-        ct, st = np.cos(th), np.sin(th)
-        vT, aT, aN, jT, jN, sT, sN = _frenet(k, sg, v, acc)
         n = len(t)
-        zeros = np.zeros(n)
-
-        def world(T: _Num, N: _Num) -> FloatArray:
-            return np.stack([T * ct - N * st, T * st + N * ct, zeros], axis=1)
-
+        phase, s, v, acc = self._law.vector(t)
+        x, y, th, ct, st, k, sg, curved = self._evaluate(s)
+        # Vectors are built as (3, N) rows (contiguous writes) and handed out as (N, 3) views.
+        position = np.empty((3, n))
+        position[0], position[1], position[2] = x, y, self.params.altitude_m
+        velocity = np.zeros((3, n))
+        np.multiply(v, ct, out=velocity[0])
+        np.multiply(v, st, out=velocity[1])
+        acceleration = np.zeros((3, n))
+        np.multiply(acc, ct, out=acceleration[0])
+        np.multiply(acc, st, out=acceleration[1])
+        jerk = np.zeros((3, n))
+        snap = np.zeros((3, n))
+        if curved.size:
+            # On lines kappa = sigma = 0: p'' = s'' t and no jerk or snap; the rest only where it curves.
+            _, _, aN, jT, jN, sT, sN = _frenet(k[curved], sg[curved], v[curved], acc[curved])
+            cc, sc = ct[curved], st[curved]
+            acceleration[0, curved] -= aN * sc
+            acceleration[1, curved] += aN * cc
+            jerk[0, curved], jerk[1, curved] = jT * cc - jN * sc, jT * sc + jN * cc
+            snap[0, curved], snap[1, curved] = sT * cc - sN * sc, sT * sc + sN * cc
         if self.params.yaw_mode is YawMode.ALONG_PATH:
-            yaw = (th + np.pi) % _TWO_PI - np.pi
+            yaw = th - _TWO_PI * np.floor((th + math.pi) / _TWO_PI)  # [-pi, pi), as _wrap
             yaw_rate, yaw_accel = v * k, acc * k + v * v * sg
         else:
-            yaw, yaw_rate, yaw_accel = np.full(n, self.params.yaw_rad), zeros.copy(), zeros.copy()
+            yaw, yaw_rate, yaw_accel = np.full(n, self.params.yaw_rad), np.zeros(n), np.zeros(n)
         return RouteSamples(
             t_s=t,
             phase=phase,
@@ -384,11 +430,11 @@ class Route:
             speed_m_s=v,
             heading_rad=th,
             curvature_1_m=k,
-            position_m=np.stack([xy[:, 0], xy[:, 1], np.full(n, self.params.altitude_m)], axis=1),
-            velocity_m_s=world(vT, zeros),
-            acceleration_m_s2=world(aT, aN),
-            jerk_m_s3=world(jT, jN),
-            snap_m_s4=world(sT, sN),
+            position_m=position.T,
+            velocity_m_s=velocity.T,
+            acceleration_m_s2=acceleration.T,
+            jerk_m_s3=jerk.T,
+            snap_m_s4=snap.T,
             yaw_rad=yaw,
             yaw_rate_rad_s=yaw_rate,
             yaw_accel_rad_s2=yaw_accel,
@@ -711,6 +757,7 @@ def _piece_arrays(pieces: list[Piece]) -> dict[str, FloatArray]:
             "a", "sgn", "w0", "F0x", "F0y", "cphi", "sphi",
         )
     }  # fmt: skip
+    A["kind"] = np.zeros(n, dtype=np.int8)
     for j, p in enumerate(pieces):
         A["s0"][j], A["length"][j] = p.start_s_m, p.length_m
         A["x0"][j], A["y0"][j] = p.start_xy_m
