@@ -7,5 +7,18 @@ from companion.planning.reference import (
     ReferenceTrajectory,
     StepReference,
 )
+from companion.planning.route import Corner, Route, RouteParams, RouteSamples, YawMode, plan_route
 
-__all__ = ["HoverReference", "Phase", "ReferenceSample", "ReferenceTrajectory", "StepReference"]
+__all__ = [
+    "Corner",
+    "HoverReference",
+    "Phase",
+    "ReferenceSample",
+    "ReferenceTrajectory",
+    "Route",
+    "RouteParams",
+    "RouteSamples",
+    "StepReference",
+    "YawMode",
+    "plan_route",
+]
