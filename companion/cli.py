@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "companion.commands.config_cmd",
     "companion.commands.report",
     "companion.commands.ops",
+    "companion.commands.plan",
+    "companion.commands.mission",
 )
 
 
