@@ -133,6 +133,74 @@ class ControlConfig(Section, frozen=True):
     hover_thrust_estimator: HoverThrustConfig = HoverThrustConfig()
 
 
+# --- link --------------------------------------------------------------------------------------------
+
+
+class SigningConfig(Section, frozen=True):
+    """MAVLink 2 message signing (off while ``key_file`` is empty)."""
+
+    key_file: str = ""
+    link_id: Annotated[int, msgspec.Meta(ge=0, le=255)] = 0
+
+
+class VisionForwardConfig(Section, frozen=True):
+    """Forwarding of the camera fix to PX4 (so that PX4's own Land/Hold failsafes have a position)."""
+
+    enabled: bool = False
+    message: Literal["vision_position_estimate", "odometry"] = "vision_position_estimate"
+
+
+class GeodeticOriginConfig(Section, frozen=True):
+    """Origin of the simulator's local frame (PX4 SIH: SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0)."""
+
+    latitude_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] = 47.397742
+    longitude_deg: Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)] = 8.545594
+    altitude_m: float = 489.4
+
+
+class TruthConfig(Section, frozen=True):
+    """Simulator ground truth: HIL_STATE_QUATERNION on PX4 SIH's display link (for the synthetic camera)."""
+
+    enabled: bool = False
+    listen: str = "udpin:127.0.0.1:19410"
+    #: Requested with SET_MESSAGE_INTERVAL when it differs from SIH's 25 Hz; 0 leaves the rate alone.
+    rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=500.0)] = 25.0
+    origin: GeodeticOriginConfig = GeodeticOriginConfig()
+
+
+class LinkConfig(Section, frozen=True):
+    """The MAVLink link to PX4."""
+
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    connection: str = "udpin:0.0.0.0:14540"
+    system_id: Annotated[int, msgspec.Meta(ge=1, le=255)] = 1
+    component_id: Annotated[int, msgspec.Meta(ge=1, le=255)] = 191
+    target_system: Annotated[int, msgspec.Meta(ge=0, le=255)] = 1
+    target_component: Annotated[int, msgspec.Meta(ge=0, le=255)] = 1
+    heartbeat_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    link_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 3.0
+    command_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
+    command_retries: Annotated[int, msgspec.Meta(ge=0, le=10)] = 3
+    attitude_message: Literal["ATTITUDE", "ATTITUDE_QUATERNION"] = "ATTITUDE"
+    attitude_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=500.0)] = 50.0
+    imu_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=500.0)] = 50.0
+    setpoint_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3
+    stall_action: Literal["land", "none"] = "land"
+    signing: SigningConfig = SigningConfig()
+    vision: VisionForwardConfig = VisionForwardConfig()
+    truth: TruthConfig = TruthConfig()
+
+    def __post_init__(self) -> None:
+        from companion.errors import LinkError
+        from companion.link.transport import parse_connection
+
+        for key, text in (("connection", self.connection), ("truth.listen", self.truth.listen)):
+            try:
+                parse_connection(text)
+            except LinkError as exc:
+                raise ValueError(f"{key}: {exc}") from None
+
+
 # --- logging -----------------------------------------------------------------------------------------
 
 
@@ -150,6 +218,7 @@ class Config(Section, frozen=True):
     vehicle: VehicleConfig = VehicleConfig()
     control: ControlConfig = ControlConfig()
     logging: LoggingConfig = LoggingConfig()
+    link: LinkConfig = LinkConfig()
 
 
 # --- composition helpers -------------------------------------------------------------------------------

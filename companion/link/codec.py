@@ -1,0 +1,267 @@
+"""Sans-IO MAVLink 2 codec over pymavlink's generated ``common`` dialect: bytes in, messages out, and back.
+
+No sockets, no clock, no event loop: a transport hands :meth:`MavlinkCodec.feed` the bytes it received and
+sends the bytes :meth:`MavlinkCodec.pack` returns. Bad input never raises: garbage bytes, truncated
+frames, wrong CRCs, unknown message ids, bad or missing signatures are counted in
+:class:`ParseCounters` and skipped.
+
+Framing is done here rather than with pymavlink's ``parse_char`` because pymavlink consumes a whole
+claimed frame length when a frame fails its CRC (a stray 0xFD in garbage can swallow the valid frames
+behind it) and raises on a bad prefix; this parser resynchronises one byte after a failed frame. Each
+candidate frame is then decoded (CRC, signature, payload) by pymavlink's generated ``MAVLink.decode``.
+
+Signing (MAVLink 2, https://mavlink.io/en/guide/message_signing.html): with a key, outgoing frames are
+signed and incoming frames without a valid signature are refused (counted, not delivered). The key lives
+in a file: 32 raw bytes or 64 hex characters; a world-readable key file is refused.
+"""
+
+from __future__ import annotations
+
+import stat
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion.errors import LinkError
+
+#: The generated dialect module; use its MAV_* constants and message classes.
+dialect = mavlink2
+MavlinkMessage = Any
+"""A decoded pymavlink message object (``mavlink2.MAVLink_*_message``)."""
+
+_STX_V2 = 0xFD
+_STX_V1 = 0xFE
+_HEADER_V2 = 10
+_HEADER_V1 = 6
+_SIGNATURE_LEN = 13
+_IFLAG_SIGNED = 0x01
+#: Largest possible MAVLink 2 frame (header + 255 payload + CRC + signature).
+MAX_FRAME_LEN = _HEADER_V2 + 255 + 2 + _SIGNATURE_LEN
+#: Signing timestamps count 10 us ticks since 2015-01-01 00:00 UTC.
+_SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+@dataclass
+class ParseCounters:
+    """What the parser saw: every byte is either in a delivered frame or counted as a problem."""
+
+    bytes_in: int = 0
+    frames_ok: int = 0
+    garbage_bytes: int = 0
+    bad_crc: int = 0
+    truncated: int = 0
+    unknown_id: int = 0
+    malformed: int = 0
+    unsigned_rejected: int = 0
+    bad_signature: int = 0
+    by_name: Counter[str] = field(default_factory=Counter)
+
+    def as_dict(self) -> dict[str, int]:
+        """Return the counters as plain integers (for status output)."""
+        return {
+            "bytes_in": self.bytes_in,
+            "frames_ok": self.frames_ok,
+            "garbage_bytes": self.garbage_bytes,
+            "bad_crc": self.bad_crc,
+            "truncated": self.truncated,
+            "unknown_id": self.unknown_id,
+            "malformed": self.malformed,
+            "unsigned_rejected": self.unsigned_rejected,
+            "bad_signature": self.bad_signature,
+        }
+
+
+def load_signing_key(path: Path) -> bytes:
+    """Return the 32-byte signing key in ``path``; LinkError if missing, malformed or world-readable."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise LinkError(f"signing key file {path}: no such file") from None
+    except OSError as exc:
+        raise LinkError(f"signing key file {path}: cannot read: {exc.strerror}") from None
+    if st.st_mode & (stat.S_IROTH | stat.S_IWOTH):
+        raise LinkError(
+            f"signing key file {path}: mode {stat.S_IMODE(st.st_mode):04o} lets every user read it; "
+            f"run chmod 600 {path}"
+        )
+    raw = path.read_bytes()
+    text = raw.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(raw) == 32:
+        return raw
+    raise LinkError(
+        f"signing key file {path}: expected 32 raw bytes or 64 hex characters, got {len(raw)} bytes"
+    )
+
+
+def signing_timestamp_now(unix_s: float | None = None) -> int:
+    """Return the MAVLink signing timestamp (10 us ticks since 2015-01-01) for a Unix time."""
+    t = time.time() if unix_s is None else unix_s
+    return max(0, int((t - _SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+class MavlinkCodec:
+    """MAVLink 2 encoder/decoder for one link end (one system/component id, one optional signing key)."""
+
+    def __init__(
+        self,
+        system_id: int,
+        component_id: int,
+        *,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
+        accept_unsigned: frozenset[int] = frozenset(),
+    ) -> None:
+        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._mav.robust_parsing = True
+        self._buf = bytearray()
+        self.counters = ParseCounters()
+        self.frames_out = 0
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise LinkError(f"signing key: expected 32 bytes, got {len(signing_key)}")
+            s = self._mav.signing
+            s.secret_key = signing_key
+            s.link_id = link_id
+            s.timestamp = signing_timestamp_now()
+            s.sign_outgoing = True
+            # Unsigned frames are refused unless their id is listed (the spec allows e.g. RADIO_STATUS).
+            s.allow_unsigned_callback = lambda _mav, msg_id: msg_id in accept_unsigned
+
+    @property
+    def system_id(self) -> int:
+        """Return the MAVLink system id this codec sends as."""
+        sysid: int = self._mav.srcSystem
+        return sysid
+
+    @property
+    def component_id(self) -> int:
+        """Return the MAVLink component id this codec sends as."""
+        compid: int = self._mav.srcComponent
+        return compid
+
+    @property
+    def mav(self) -> Any:
+        """Return pymavlink's MAVLink object (its ``*_encode`` builders make messages for :meth:`pack`)."""
+        return self._mav
+
+    # --- outgoing ------------------------------------------------------------------------------------
+
+    def pack(self, msg: MavlinkMessage) -> bytes:
+        """Return the wire bytes of ``msg`` (MAVLink 2, signed when a key is set); advances the sequence."""
+        buf: bytes = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.frames_out += 1
+        return buf
+
+    # --- incoming ------------------------------------------------------------------------------------
+
+    def feed(self, data: bytes, *, datagram: bool = False) -> list[MavlinkMessage]:
+        """Return the messages completed by ``data``.
+
+        ``datagram=True`` (UDP) treats ``data`` as self-contained: a frame cut off at its end is counted
+        as truncated and dropped instead of waiting for more bytes (the next datagram starts afresh).
+        """
+        self.counters.bytes_in += len(data)
+        buf = self._buf
+        buf += data
+        out: list[MavlinkMessage] = []
+        pos = 0
+        n = len(buf)
+        c = self.counters
+        while pos < n:
+            i2 = buf.find(b"\xfd", pos)
+            i1 = buf.find(b"\xfe", pos)
+            if i2 < 0 and i1 < 0:
+                c.garbage_bytes += n - pos
+                pos = n
+                break
+            i = i1 if i2 < 0 else i2 if i1 < 0 else min(i1, i2)
+            c.garbage_bytes += i - pos
+            pos = i
+            if buf[i] == _STX_V2:
+                if n - i < 3:
+                    break
+                plen, incompat = buf[i + 1], buf[i + 2]
+                if incompat & ~_IFLAG_SIGNED:
+                    # No MAVLink 2 frame sets unknown incompatibility flags: not a frame start.
+                    c.garbage_bytes += 1
+                    pos = i + 1
+                    continue
+                total = _HEADER_V2 + plen + 2 + (_SIGNATURE_LEN if incompat & _IFLAG_SIGNED else 0)
+            else:
+                if n - i < 2:
+                    break
+                total = _HEADER_V1 + buf[i + 1] + 2
+            if n - i < total:
+                break
+            frame = bytearray(buf[i : i + total])
+            msg = self._decode(frame)
+            if msg is _UNKNOWN:
+                c.unknown_id += 1
+                end = i + total
+                # Trust the claimed length only when it lands on the next frame start (or the end).
+                pos = end if end == n or buf[end] in (_STX_V1, _STX_V2) else i + 1
+            elif msg is None:
+                pos = i + 1
+            else:
+                out.append(msg)
+                pos = i + total
+        if pos < n and datagram:
+            c.truncated += 1
+            pos = n
+        del buf[:pos]
+        if len(buf) > MAX_FRAME_LEN:
+            # Cannot happen with a correct length check; keeps memory bounded whatever arrives.
+            c.garbage_bytes += len(buf)
+            buf.clear()
+        return out
+
+    def _decode(self, frame: bytearray) -> MavlinkMessage | None:
+        c = self.counters
+        signed = frame[0] == _STX_V2 and bool(frame[2] & _IFLAG_SIGNED)
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == _STX_V2 else frame[5]
+        if msg_id not in mavlink2.mavlink_map:
+            return _UNKNOWN
+        try:
+            msg = self._mav.decode(frame)
+        except mavlink2.MAVError as exc:
+            reason = exc.message
+            if "CRC" in reason:
+                c.bad_crc += 1
+            elif "signature" in reason:
+                if signed:
+                    c.bad_signature += 1
+                else:
+                    c.unsigned_rejected += 1
+            else:
+                c.malformed += 1
+            return None
+        except Exception:  # pymavlink raises struct/index errors on some malformed payloads
+            c.malformed += 1
+            return None
+        c.frames_ok += 1
+        c.by_name[msg.get_type()] += 1
+        return msg
+
+    def reset(self) -> None:
+        """Forget any partial frame (e.g. after a serial reconnect)."""
+        if self._buf:
+            self.counters.truncated += 1
+        self._buf.clear()
+
+
+class _Unknown:
+    pass
+
+
+_UNKNOWN: Any = _Unknown()

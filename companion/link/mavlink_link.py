@@ -1,0 +1,390 @@
+"""The pymavlink backend of :class:`~companion.link.base.Link`: transport + sans-IO codec + PX4 rules.
+
+Receive path (in the event loop, no queue): transport callback -> codec -> typed telemetry -> mailboxes.
+Background (``run``): companion HEARTBEAT at ``heartbeat_hz``, link-loss detection, COMMAND_LONG
+retransmission, stream-rate requests on every (re)connection, the setpoint watchdog, TIMESYNC replies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from companion import frames
+from companion.config import LinkConfig
+from companion.control.command import AttitudeThrustCommand
+from companion.errors import LinkError
+from companion.link import px4
+from companion.link.base import SetpointWatchdog
+from companion.link.codec import MavlinkCodec, MavlinkMessage, dialect, load_signing_key
+from companion.link.mailbox import LatestMailbox
+from companion.link.px4 import CommandLong, CommandResult, CommandTracker
+from companion.link.telemetry import (
+    BatteryState,
+    HeartbeatState,
+    LandedState,
+    LocalPosition,
+    RemoteClock,
+    VehicleStatus,
+    attitude_from_attitude,
+    attitude_from_quaternion,
+    battery_from_sys_status,
+    imu_from_highres,
+    is_autopilot_heartbeat,
+    local_position_from_ned,
+)
+from companion.link.transport import Transport, open_transport, parse_connection
+from companion.log import get_logger
+from companion.messages import AttitudeSample, ImuSample, PositionFix
+
+Clock = Callable[[], float]
+
+_HOUSEKEEPING_PERIOD_S = 0.02
+
+
+class MavlinkLink:
+    """Link to PX4 over pymavlink's generated dialect (see :mod:`companion.link.base`)."""
+
+    def __init__(
+        self, config: LinkConfig, clock: Clock = time.monotonic, transport: Transport | None = None
+    ) -> None:
+        self.config = config
+        self.clock = clock
+        self._transport = (
+            transport if transport is not None else open_transport(parse_connection(config.connection))
+        )
+        key = load_signing_key(Path(config.signing.key_file)) if config.signing.key_file else None
+        self.codec = MavlinkCodec(
+            config.system_id, config.component_id, signing_key=key, link_id=config.signing.link_id
+        )
+        self.attitude: LatestMailbox[AttitudeSample] = LatestMailbox("attitude")
+        self.imu: LatestMailbox[ImuSample] = LatestMailbox("imu")
+        self.status: LatestMailbox[VehicleStatus] = LatestMailbox("status")
+        self.battery: LatestMailbox[BatteryState] = LatestMailbox("battery")
+        self.local_position: LatestMailbox[LocalPosition] = LatestMailbox("local_position")
+        self._hb = HeartbeatState()
+        self._remote_clock = RemoteClock()
+        self._tracker = CommandTracker(config.command_timeout_s, config.command_retries)
+        self._waiters: dict[int, asyncio.Future[CommandResult]] = {}
+        self._watchdog = SetpointWatchdog(config.setpoint_timeout_s)
+        self._connected_event = asyncio.Event()
+        self._target_system = config.target_system
+        self._target_component = config.target_component
+        self._streams_requested = False
+        self._t0 = clock()
+        self._error: BaseException | None = None
+        self._log = get_logger("link")
+        self.setpoints_sent = 0
+        self.setpoints_dropped = 0
+        self.vision_sent = 0
+        self.watchdog_lands = 0
+        self.timesync_replies = 0
+
+    # --- lifecycle -------------------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Open the transport and do the background work until cancelled."""
+        try:
+            await self._transport.open(self._on_bytes)
+        except BaseException as exc:
+            self._error = exc
+            self._connected_event.set()
+            raise
+        next_heartbeat = self.clock()
+        period = 1.0 / self.config.heartbeat_hz
+        try:
+            while True:
+                now = self.clock()
+                if now >= next_heartbeat:
+                    self._send(px4.companion_heartbeat())
+                    next_heartbeat = now + period
+                self._housekeeping(now)
+                await asyncio.sleep(_HOUSEKEEPING_PERIOD_S)
+        finally:
+            for fut in self._waiters.values():
+                if not fut.done():
+                    fut.set_result(CommandResult.NO_LINK)
+            self._waiters.clear()
+            self._transport.close()
+
+    async def wait_connected(self, timeout_s: float) -> VehicleStatus:
+        """Return the status once an autopilot heartbeat arrived; LinkError after ``timeout_s``."""
+        try:
+            await asyncio.wait_for(self._connected_event.wait(), timeout_s)
+        except TimeoutError:
+            raise LinkError(
+                f"connection {self.config.connection}: no autopilot heartbeat within {timeout_s:.1f} s"
+            ) from None
+        if self._error is not None:
+            raise LinkError(f"connection {self.config.connection}: {self._error}") from self._error
+        return self.vehicle_status()
+
+    def vehicle_status(self) -> VehicleStatus:
+        """Return the latest status."""
+        return self._hb.snapshot(self.clock())
+
+    # --- receive -----------------------------------------------------------------------------------------
+
+    def _on_bytes(self, data: bytes) -> None:
+        now = self.clock()
+        for msg in self.codec.feed(data, datagram=self._transport.datagram):
+            self._on_message(msg, now)
+
+    def _on_message(self, msg: MavlinkMessage, now: float) -> None:
+        name = msg.get_type()
+        src_system = msg.get_srcSystem()
+        if name == "HEARTBEAT":
+            if not is_autopilot_heartbeat(msg):
+                return
+            was_connected = self._hb.connected
+            self._hb.on_heartbeat(msg, now)
+            if self._target_system == 0:
+                self._target_system = src_system
+            if not was_connected:
+                self._log.info(
+                    "autopilot connected", system=src_system, mode=self._hb.snapshot(now).mode_name
+                )
+                self._streams_requested = False
+            self._connected_event.set()
+            self.status.put(self._hb.snapshot(now))
+            return
+        if self._target_system and src_system != self._target_system:
+            return
+        if name == "ATTITUDE":
+            if self.config.attitude_message == "ATTITUDE":
+                t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
+                self.attitude.put(attitude_from_attitude(msg, t))
+        elif name == "ATTITUDE_QUATERNION":
+            if self.config.attitude_message == "ATTITUDE_QUATERNION":
+                t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
+                self.attitude.put(attitude_from_quaternion(msg, t))
+        elif name == "HIGHRES_IMU":
+            t = self._remote_clock.to_local(msg.time_usec * 1e-6, now)
+            self.imu.put(imu_from_highres(msg, t))
+        elif name == "LOCAL_POSITION_NED":
+            t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
+            self.local_position.put(local_position_from_ned(msg, t))
+        elif name == "SYS_STATUS":
+            self.battery.put(battery_from_sys_status(msg, now))
+        elif name == "EXTENDED_SYS_STATE":
+            try:
+                landed = LandedState(int(msg.landed_state))
+            except ValueError:
+                landed = LandedState.UNDEFINED
+            if landed is not self._hb.landed_state:
+                self._hb.landed_state = landed
+                self.status.put(self._hb.snapshot(now))
+        elif name == "COMMAND_ACK":
+            done = self._tracker.on_ack(msg, now)
+            if done is not None:
+                self._finish(done[0], done[1])
+        elif name == "TIMESYNC" and msg.tc1 == 0:
+            # Answer PX4's time sync requests so that it can map our timestamps (vision fixes).
+            self._send(dialect.MAVLink_timesync_message(int(now * 1e9), msg.ts1))
+            self.timesync_replies += 1
+
+    # --- background ---------------------------------------------------------------------------------------
+
+    def _housekeeping(self, now: float) -> None:
+        if self._hb.check_timeout(now, self.config.link_timeout_s):
+            self._log.warning("autopilot link lost", timeout_s=self.config.link_timeout_s)
+            self.status.put(self._hb.snapshot(now))
+        if self._hb.connected and not self._streams_requested:
+            self._streams_requested = True
+            self._request_streams()
+        resend, expired = self._tracker.poll(now)
+        for m in resend:
+            self._send(m)
+        for cmd in expired:
+            self._finish(cmd, CommandResult.TIMEOUT)
+        in_offboard = self._hb.mode == px4.OFFBOARD
+        if self._watchdog.check(now, in_offboard) and self.config.stall_action == "land":
+            self._log.error(
+                "setpoints stopped in OFFBOARD: commanding LAND", timeout_s=self._watchdog.timeout_s
+            )
+            self.watchdog_lands += 1
+            self._start_command(px4.land_command())
+
+    def _request_streams(self) -> None:
+        att_id = (
+            dialect.MAVLINK_MSG_ID_ATTITUDE
+            if self.config.attitude_message == "ATTITUDE"
+            else dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        )
+        if self.config.attitude_rate_hz > 0.0:
+            self._start_command(px4.set_message_interval_command(att_id, self.config.attitude_rate_hz))
+        if self.config.imu_rate_hz > 0.0:
+            # One SET_MESSAGE_INTERVAL at a time per MAV_CMD id: queue the IMU one behind the attitude one.
+            asyncio.get_running_loop().call_later(
+                0.05,
+                self._start_command,
+                px4.set_message_interval_command(dialect.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz),
+            )
+
+    # --- commands ------------------------------------------------------------------------------------------
+
+    def _start_command(self, command: CommandLong) -> asyncio.Future[CommandResult]:
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[CommandResult] = loop.create_future()
+        if not self._transport.connected:
+            fut.set_result(CommandResult.NO_LINK)
+            return fut
+        old = self._waiters.pop(command.command, None)
+        if old is not None and not old.done():
+            old.set_result(CommandResult.CANCELLED)
+        self._waiters[command.command] = fut
+        self._send(self._tracker.start(command, self._target_system, self._target_component, self.clock()))
+        return fut
+
+    def _finish(self, command: CommandLong, result: CommandResult) -> None:
+        fut = self._waiters.pop(command.command, None)
+        if fut is not None and not fut.done():
+            fut.set_result(result)
+        if not result.ok:
+            self._log.warning("command not accepted", command=command.name, result=result.name)
+
+    async def command(self, command: CommandLong) -> CommandResult:
+        """Send a COMMAND_LONG and return PX4's result (or TIMEOUT after the retries)."""
+        return await self._start_command(command)
+
+    async def arm(self) -> CommandResult:
+        """Arm the vehicle."""
+        return await self.command(px4.arm_command(True))
+
+    async def disarm(self) -> CommandResult:
+        """Disarm the vehicle."""
+        return await self.command(px4.arm_command(False))
+
+    async def request_offboard(self) -> CommandResult:
+        """Switch to OFFBOARD."""
+        return await self.command(px4.set_mode_command(px4.OFFBOARD))
+
+    async def set_mode(self, mode: px4.Px4Mode) -> CommandResult:
+        """Switch to any PX4 mode."""
+        return await self.command(px4.set_mode_command(mode))
+
+    async def land(self) -> CommandResult:
+        """Switch to AUTO.LAND."""
+        return await self.command(px4.land_command())
+
+    async def set_message_rate(self, message_id: int, rate_hz: float) -> CommandResult:
+        """Ask PX4 to stream ``message_id`` at ``rate_hz``."""
+        return await self.command(px4.set_message_interval_command(message_id, rate_hz))
+
+    # --- send ------------------------------------------------------------------------------------------
+
+    def _send(self, msg: MavlinkMessage) -> bool:
+        return self._transport.send(self.codec.pack(msg))
+
+    def _time_boot_ms(self) -> int:
+        return int((self.clock() - self._t0) * 1000.0)
+
+    def send_setpoint(self, command: AttitudeThrustCommand, thrust_normalised: float) -> bool:
+        """Send SET_ATTITUDE_TARGET (type_mask 7) for ``command``; feeds the watchdog."""
+        self._watchdog.fed(self.clock())
+        msg = px4.set_attitude_target(
+            command, thrust_normalised, self._time_boot_ms(), self._target_system, self._target_component
+        )
+        ok = self._send(msg)
+        if ok:
+            self.setpoints_sent += 1
+        else:
+            self.setpoints_dropped += 1
+        return ok
+
+    def forward_position_fix(self, fix: PositionFix) -> bool:
+        """Forward a camera fix (ENU) as VISION_POSITION_ESTIMATE or ODOMETRY (NED) when enabled."""
+        if not self.config.vision.enabled:
+            return False
+        ok = self._send(vision_message(fix, self.config.vision.message))
+        if ok:
+            self.vision_sent += 1
+        return ok
+
+    def counters(self) -> dict[str, float]:
+        """Return the link's counters for ``status``."""
+        out: dict[str, float] = {f"parse_{k}": float(v) for k, v in self.codec.counters.as_dict().items()}
+        tc = self._transport.counters
+        out.update(
+            packets_in=tc.packets_in,
+            packets_out=tc.packets_out,
+            foreign_packets=tc.foreign_packets,
+            send_dropped=tc.send_dropped,
+            setpoints_sent=self.setpoints_sent,
+            setpoints_dropped=self.setpoints_dropped,
+            vision_sent=self.vision_sent,
+            heartbeats_in=self._hb.heartbeats,
+            link_losses=self._hb.link_losses,
+            commands_sent=self._tracker.sent,
+            commands_retransmitted=self._tracker.retransmitted,
+            commands_timed_out=self._tracker.timeouts,
+            watchdog_trips=self._watchdog.trips,
+            watchdog_lands=self.watchdog_lands,
+            timesync_replies=self.timesync_replies,
+        )
+        for box in (self.attitude, self.imu, self.status, self.battery, self.local_position):
+            out[f"mailbox_{box.name}_drops"] = box.drops
+        return out
+
+
+def vision_message(fix: PositionFix, kind: str) -> MavlinkMessage:
+    """Return VISION_POSITION_ESTIMATE or ODOMETRY (NED/FRD, time in us of the daemon clock) for a fix."""
+    p = frames.enu_to_ned(fix.position_m)
+    cov_enu = np.asarray(fix.covariance_m2, dtype=np.float64)
+    # Swapping x and y turns an ENU covariance into NED (the sign of z does not change a variance).
+    perm = [1, 0, 2]
+    cov = cov_enu[np.ix_(perm, perm)]
+    usec = int(fix.t_s * 1e6)
+    nan = math.nan
+    if kind == "odometry":
+        q = (
+            frames.quaternion_enu_to_ned(fix.attitude_wxyz)
+            if fix.attitude_wxyz is not None
+            else np.array([nan, 0.0, 0.0, 0.0])
+        )
+        pose_cov = [nan] * 21
+        pose_cov[0], pose_cov[1], pose_cov[2] = cov[0, 0], cov[0, 1], cov[0, 2]
+        pose_cov[6], pose_cov[7], pose_cov[11] = cov[1, 1], cov[1, 2], cov[2, 2]
+        return dialect.MAVLink_odometry_message(
+            usec,
+            dialect.MAV_FRAME_LOCAL_NED,
+            dialect.MAV_FRAME_BODY_FRD,
+            float(p[0]),
+            float(p[1]),
+            float(p[2]),
+            [float(v) for v in q],
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            pose_cov,
+            [nan] * 21,
+            0,
+            dialect.MAV_ESTIMATOR_TYPE_VISION,
+            0,
+        )
+    euler = (
+        frames.euler_enu_to_ned(frames.euler_from_quaternion(fix.attitude_wxyz))
+        if fix.attitude_wxyz is not None
+        else np.array([nan, nan, nan])
+    )
+    covariance = [nan] * 21
+    covariance[0], covariance[1], covariance[2] = cov[0, 0], cov[0, 1], cov[0, 2]
+    covariance[6], covariance[7], covariance[11] = cov[1, 1], cov[1, 2], cov[2, 2]
+    return dialect.MAVLink_vision_position_estimate_message(
+        usec,
+        float(p[0]),
+        float(p[1]),
+        float(p[2]),
+        float(euler[0]),
+        float(euler[1]),
+        float(euler[2]),
+        covariance,
+    )
