@@ -347,6 +347,8 @@ class SimulatedVehicle:
         else:
             a[2] = 3.0 * (v_down_sp - v[2])
         a[2] = min(max(a[2], -4.0), 4.0)
+        # Cancel the linear drag (PX4's velocity controller does it with its integrator).
+        a += (self.plant.drag_n_per_m_s / m) * v
         # Body z (FRD, down) must oppose the specific force a - g e_down (eq. 1 in NED).
         b = -(a - np.array([0.0, 0.0, g]))
         u1 = m * float(np.linalg.norm(b))
