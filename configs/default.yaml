@@ -41,3 +41,34 @@ control:
 logging:
   level: info                 # debug | info | warning | error
   format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json
+
+link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists only on this wire)
+  backend: pymavlink          # pymavlink (sans-IO codec, default) | mavsdk (optional extra: pip install 'companion[mavsdk]')
+  connection: udpin:0.0.0.0:14540   # udpin:HOST:PORT (answer the first peer) | udpout:HOST:PORT | /dev/serial0:921600
+  system_id: 1                # our MAVLink system id (PX4 convention: the autopilot's own, 1)
+  component_id: 191           # our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)
+  target_system: 1            # the autopilot's system id (0: take it from its first heartbeat)
+  target_component: 1         # the autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1)
+  heartbeat_hz: 1.0           # companion HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) rate, Hz
+  link_timeout_s: 3.0         # no autopilot heartbeat for this long -> link lost, s
+  command_timeout_s: 0.5      # COMMAND_LONG: wait this long for COMMAND_ACK before re-sending, s
+  command_retries: 3          # COMMAND_LONG: re-sends before giving up (result TIMEOUT)
+  attitude_message: ATTITUDE  # ATTITUDE | ATTITUDE_QUATERNION: which stream feeds the estimator
+  attitude_rate_hz: 50.0      # requested with MAV_CMD_SET_MESSAGE_INTERVAL on connect, Hz (0: leave PX4's rate)
+  imu_rate_hz: 50.0           # HIGHRES_IMU rate requested on connect, Hz (0: leave PX4's rate)
+  setpoint_timeout_s: 0.3     # watchdog: no setpoint from the controller for this long in OFFBOARD -> stall_action, s (0: off)
+  stall_action: land          # land: command AUTO.LAND (and stop MAVSDK's re-sending) | none: rely on PX4's COM_OF_LOSS_T
+  signing:                    # MAVLink 2 message signing: sign outgoing, refuse unsigned incoming
+    key_file: ""              # file holding the 32-byte key (raw or 64 hex chars), mode 600; empty: signing off
+    link_id: 0                # signing link id (0-255)
+  vision:                     # forward camera fixes so PX4's own failsafes have a position (set EKF2_EV_CTRL)
+    enabled: false
+    message: vision_position_estimate   # vision_position_estimate | odometry (NED, time in us of the daemon clock)
+  truth:                      # simulator ground truth: HIL_STATE_QUATERNION on PX4 SIH's display link
+    enabled: false
+    listen: udpin:127.0.0.1:19410       # where SIH (and companion vehicle-sim) send it
+    rate_hz: 25.0             # SIH sends 25 Hz; another value is requested with SET_MESSAGE_INTERVAL (SITL: up to ~100 Hz)
+    origin:                   # SIH's local-frame origin (SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0)
+      latitude_deg: 47.397742
+      longitude_deg: 8.545594
+      altitude_m: 489.4

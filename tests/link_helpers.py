@@ -12,7 +12,7 @@ from companion.sim.vehicle import VehicleSimConfig, VehicleSimThread
 
 
 def sih_quad_scenario() -> Scenario:
-    """Return a hover scenario on the PX4 SIH quad (m 1 kg, hover 0.49, drag 1, T 0.085, d 0.6, delay 50 ms)."""
+    """Return a hover scenario on the PX4 SIH quad (1 kg, hover 0.49, drag 1, T 0.085, d 0.6, 50 ms)."""
     from companion.config import AttitudeConfig
 
     vehicle = VehicleConfig(

@@ -51,9 +51,7 @@ async def wait_for(predicate: object, timeout_s: float) -> bool:
 
 
 @pytest.mark.asyncio
-async def test_that_a_real_mavsdk_client_flies_the_vehicle_and_losing_it_triggers_the_offboard_loss_action() -> (
-    None
-):
+async def test_that_a_real_mavsdk_client_flies_the_vehicle_and_losing_it_triggers_offboard_loss() -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.autopilot import Autopilot
     from mavsdk.asyncio.plugins.action import ActionAsync

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -166,7 +165,7 @@ def test_that_key_files_are_read_as_hex_or_raw(tmp_path: Path) -> None:
 def test_that_a_world_readable_key_file_is_refused(tmp_path: Path) -> None:
     f = tmp_path / "k.hex"
     f.write_text(KEY.hex())
-    os.chmod(f, 0o644)
+    f.chmod(0o644)
     with pytest.raises(LinkError, match=r"mode 0644 lets every user read it"):
         load_signing_key(f)
 

@@ -229,3 +229,12 @@ async def test_that_a_mailbox_keeps_the_latest_and_counts_what_it_dropped() -> N
     assert not waiter.done()
     box.put(7)
     assert await waiter == 7 and box.drops == 4
+
+
+@given(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-3.14, 3.14))
+def test_that_the_fast_setpoint_conversion_is_the_quaternion_conversion(
+    roll: float, pitch: float, yaw: float
+) -> None:
+    cmd = AttitudeThrustCommand(t_s=0.0, roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, thrust_n=1.0)
+    slow = frames.quaternion_enu_to_ned(frames.quaternion_from_euler([roll, pitch, yaw]))
+    assert frames.quaternion_angle_between(px4.attitude_quaternion_ned(cmd), slow) < 1e-9

@@ -293,8 +293,10 @@ TYPE_MASK_ATTITUDE_THRUST = (
 
 def attitude_quaternion_ned(command: AttitudeThrustCommand) -> np.ndarray:
     """Return the wxyz attitude of FRD in NED for the core's ENU/FLU Z-Y-X command angles."""
-    q_enu = frames.quaternion_from_euler([command.roll_rad, command.pitch_rad, command.yaw_rad])
-    return frames.quaternion_enu_to_ned(q_enu)
+    # Converting the three angles and building one quaternion is the same rotation as converting the ENU
+    # quaternion (frames tests both), at half the cost of the two quaternion products: this runs at 100 Hz.
+    euler_ned = frames.euler_enu_to_ned([command.roll_rad, command.pitch_rad, command.yaw_rad])
+    return frames.quaternion_from_euler(euler_ned)
 
 
 def set_attitude_target(

@@ -117,7 +117,7 @@ class RemoteClock:
         self.resets = 0
 
     def to_local(self, remote_s: float, arrival_s: float) -> float:
-        """Return the daemon time of a sample stamped ``remote_s`` (vehicle clock), arrived at ``arrival_s``."""
+        """Return the daemon time of a sample stamped ``remote_s`` (vehicle clock) at ``arrival_s``."""
         if remote_s < self._last_remote_s - 1.0:
             self._offset_s = None
             self.resets += 1
