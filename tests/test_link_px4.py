@@ -238,3 +238,32 @@ def test_that_the_fast_setpoint_conversion_is_the_quaternion_conversion(
     cmd = AttitudeThrustCommand(t_s=0.0, roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, thrust_n=1.0)
     slow = frames.quaternion_enu_to_ned(frames.quaternion_from_euler([roll, pitch, yaw]))
     assert frames.quaternion_angle_between(px4.attitude_quaternion_ned(cmd), slow) < 1e-9
+
+
+def test_that_a_vision_fix_is_forwarded_in_ned_with_its_covariance() -> None:
+    from companion.link.mavlink_link import vision_message
+    from companion.messages import PositionFix
+
+    cov = np.diag([1e-4, 4e-4, 9e-4])  # ENU: x (east), y (north), z (up)
+    fix = PositionFix(t_s=12.5, position_m=np.array([1.0, 2.0, 3.0]), covariance_m2=cov)
+    vpe = vision_message(fix, "vision_position_estimate")
+    assert (vpe.usec, vpe.x, vpe.y, vpe.z) == (12_500_000, 2.0, 1.0, -3.0)
+    assert vpe.covariance[0] == pytest.approx(4e-4) and vpe.covariance[6] == pytest.approx(1e-4)
+    assert math.isnan(vpe.yaw)  # no attitude from the marker: PX4 falls back to its parameters
+    odom = vision_message(fix, "odometry")
+    assert (odom.frame_id, odom.x, odom.y, odom.z) == (dialect.MAV_FRAME_LOCAL_NED, 2.0, 1.0, -3.0)
+    assert math.isnan(odom.q[0])
+
+
+@pytest.mark.parametrize(
+    ("connection", "url"),
+    [
+        ("udpin:0.0.0.0:14540", "udpin://0.0.0.0:14540"),
+        ("udpout:127.0.0.1:14580", "udpout://127.0.0.1:14580"),
+        ("/dev/serial0:921600", "serial:///dev/serial0:921600"),
+    ],
+)
+def test_that_connection_strings_become_mavsdk_urls(connection: str, url: str) -> None:
+    from companion.link.mavsdk_link import mavsdk_url
+
+    assert mavsdk_url(connection) == url
