@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "companion.commands.ops",
     "companion.commands.plan",
     "companion.commands.mission",
+    "companion.commands.vehicle_sim",
 )
 
 
