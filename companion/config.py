@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
+import numpy as np
+import numpy.typing as npt
 import yaml
 
 from companion.control.command import Limits
@@ -24,6 +26,7 @@ from companion.control.paper import PaperGains
 from companion.control.thrust import HoverThrustEstimator, ThrustMap
 from companion.dynamics import STANDARD_GRAVITY_M_S2, AttitudeResponse, PlantParams
 from companion.errors import ConfigError
+from companion.estimation import EkfSettings, ProcessNoise
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -133,6 +136,48 @@ class ControlConfig(Section, frozen=True):
     hover_thrust_estimator: HoverThrustConfig = HoverThrustConfig()
 
 
+# --- estimator ---------------------------------------------------------------------------------------
+
+
+class EstimatorNoiseConfig(Section, frozen=True):
+    """Process noise of the EKF: continuous white-noise densities (square roots of the PSDs)."""
+
+    #: On each velocity axis: unmodelled accelerations (thrust map, discretisation), m/s^2 per sqrt(Hz).
+    acceleration_m_s2_per_rt_hz: NonNegative = 0.1
+    #: On each attitude-rate state: the autopilot loop's deviation from eq. 2, rad/s^2 per sqrt(Hz).
+    euler_acceleration_rad_s2_per_rt_hz: NonNegative = 0.5
+    #: Random walk of each disturbance-acceleration state, m/s^2 per sqrt(s).
+    disturbance_m_s2_per_rt_s: NonNegative = 0.05
+
+
+class EstimatorInitialConfig(Section, frozen=True):
+    """Standard deviations of the EKF's initial estimate (per axis)."""
+
+    position_m: Positive = 0.02
+    velocity_m_s: Positive = 0.05
+    attitude_deg: Positive = 1.0
+    attitude_rate_rad_s: Positive = 0.05
+    disturbance_m_s2: Positive = 0.5
+
+
+class EstimatorConfig(Section, frozen=True):
+    """The extended Kalman filter of eq. 10 (companion.estimation)."""
+
+    #: Three extra states estimating an external acceleration (wind, model error) that the laws cancel.
+    disturbance_states: bool = True
+    process_noise: EstimatorNoiseConfig = EstimatorNoiseConfig()
+    initial_sigma: EstimatorInitialConfig = EstimatorInitialConfig()
+    #: Noise of the autopilot's attitude telemetry as the filter assumes it (ATTITUDE carries none).
+    attitude_sigma_deg: Positive = 0.5
+    body_rate_sigma_rad_s: Positive = 0.01
+    #: Mahalanobis gate in the paper's sigma units (3.5): the chi-square quantile of the same tail mass.
+    gate_sigma: Positive = 3.5
+    #: How old a measurement may be and still be applied at its own time, s.
+    history_s: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.3
+    #: Longest single prediction step, s.
+    max_predict_step_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.02
+
+
 # --- logging -----------------------------------------------------------------------------------------
 
 
@@ -150,6 +195,7 @@ class Config(Section, frozen=True):
     vehicle: VehicleConfig = VehicleConfig()
     control: ControlConfig = ControlConfig()
     logging: LoggingConfig = LoggingConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
 
 
 # --- composition helpers -------------------------------------------------------------------------------
@@ -186,6 +232,40 @@ def hover_thrust_estimator(config: Config) -> HoverThrustEstimator:
         gate_sigma=h.gate_sigma,
         gravity_m_s2=config.vehicle.gravity_m_s2,
     )
+
+
+def ekf_settings(config: Config) -> EkfSettings:
+    """Return the EKF's settings: the configured vehicle as its model, noises, gate and history."""
+    e = config.estimator
+    n = e.process_noise
+    return EkfSettings(
+        model=config.vehicle.plant_params(),
+        noise=ProcessNoise(
+            acceleration_psd=n.acceleration_m_s2_per_rt_hz**2,
+            euler_acceleration_psd=n.euler_acceleration_rad_s2_per_rt_hz**2,
+            disturbance_psd=n.disturbance_m_s2_per_rt_s**2,
+        ),
+        disturbance_states=e.disturbance_states,
+        gate_sigma=e.gate_sigma,
+        history_s=e.history_s,
+        max_step_s=e.max_predict_step_s,
+    )
+
+
+def ekf_initial_covariance(config: Config) -> npt.NDArray[np.float64]:
+    """Return the EKF's initial covariance P0 (12 or 15 states) from ``estimator.initial_sigma``."""
+    s = config.estimator.initial_sigma
+    sigmas = [s.position_m] * 3 + [s.velocity_m_s] * 3 + [math.radians(s.attitude_deg)] * 3
+    sigmas += [s.attitude_rate_rad_s] * 3
+    if config.estimator.disturbance_states:
+        sigmas += [s.disturbance_m_s2] * 3
+    return np.diag(np.square(sigmas))
+
+
+def attitude_measurement_covariance(config: Config) -> npt.NDArray[np.float64]:
+    """Return R (6x6) of the autopilot's [euler (rad), body rates (rad/s)] as the EKF assumes it."""
+    e = config.estimator
+    return np.diag([math.radians(e.attitude_sigma_deg) ** 2] * 3 + [e.body_rate_sigma_rad_s**2] * 3)
 
 
 # --- loading -------------------------------------------------------------------------------------------

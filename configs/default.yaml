@@ -38,6 +38,24 @@ control:
     accel_noise_m_s2: 0.5            # vertical acceleration measurement noise, m/s^2
     gate_sigma: 3.0                  # innovations beyond this many sigma are ignored
 
+estimator:                    # the EKF of eq. 10 (companion.estimation): camera fixes + autopilot attitude
+  disturbance_states: true    # 3 extra states: external acceleration (wind, model error), ENU m/s^2, cancelled by the laws
+  process_noise:              # continuous white noise (square roots of the spectral densities)
+    acceleration_m_s2_per_rt_hz: 0.1           # on each velocity axis, m/s^2/sqrt(Hz)
+    euler_acceleration_rad_s2_per_rt_hz: 0.5   # on each attitude-rate state (autopilot vs eq. 2), rad/s^2/sqrt(Hz)
+    disturbance_m_s2_per_rt_s: 0.05            # random walk of each disturbance state, m/s^2/sqrt(s)
+  initial_sigma:              # standard deviations of the initial estimate, per axis
+    position_m: 0.02
+    velocity_m_s: 0.05
+    attitude_deg: 1.0
+    attitude_rate_rad_s: 0.05
+    disturbance_m_s2: 0.5
+  attitude_sigma_deg: 0.5     # autopilot attitude noise the filter assumes, deg (ATTITUDE carries no covariance)
+  body_rate_sigma_rad_s: 0.01 # autopilot body-rate noise the filter assumes, rad/s
+  gate_sigma: 3.5             # Mahalanobis gate, paper's sigma units: chi-square quantile of the same tail (17.8 for 3-D)
+  history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
+  max_predict_step_s: 0.02    # longest single prediction step, s
+
 logging:
   level: info                 # debug | info | warning | error
   format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json

@@ -1,4 +1,4 @@
-"""Helpers that fly a scenario in the lockstep simulator with exact state (no noise) for control tests."""
+"""Helpers that fly a scenario in the lockstep simulator with exact state (no noise, no estimator) for control tests."""
 
 from __future__ import annotations
 
@@ -37,6 +37,7 @@ def fly(
         wind=wind or WindSpec(),
         physics_rate_hz=physics_rate_hz,
         settle_s=0.0,
+        state_source="noisy_truth",
     )
     config = scenario_config(scenario, None, [f"control.law={law}", *overrides])
     return run_lockstep(scenario, config)

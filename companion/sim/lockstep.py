@@ -27,8 +27,9 @@ from companion.metrics import (
     compute_metrics,
     step_response_figures,
 )
+from companion.sim.estimation_loop import EstimationRecord, SimulatedEstimation
 from companion.sim.scenarios import Scenario, StepSpec
-from companion.state import EUL, POS, VEL, VehicleState
+from companion.state import EUL, EUL_RATE, POS, VEL, VehicleState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -60,10 +61,18 @@ class LockstepResult:
     wall_time_s: float
     realtime_factor: float
     diverged_at_s: float | None
+    #: The estimator's record when the controller flew on the EKF (state_source: ekf).
+    estimation: EstimationRecord | None = None
 
 
-def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepResult:
-    """Return the result of flying ``scenario`` with ``config`` (already merged with the scenario)."""
+def run_lockstep(
+    scenario: Scenario, config: Config, seed: int = 0, *, record_nees: bool = False
+) -> LockstepResult:
+    """Return the result of flying ``scenario`` with ``config`` (already merged with the scenario).
+
+    ``record_nees`` also records the estimator's NEES against the truth at every tick (for consistency
+    tests; costs a solve per tick).
+    """
     rng = np.random.default_rng(seed)
     trajectory = scenario.trajectory()
     plant = scenario.vehicle.plant_params()  # the truth
@@ -96,6 +105,23 @@ def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepR
         ]
     )
     accel_sigma = scenario.sensors.accel_sigma_m_s2
+    # The estimator's randomness has its own streams, so the noisy-truth mode draws exactly as before.
+    estimation: SimulatedEstimation | None = None
+    if scenario.state_source == "ekf":
+        model = config.vehicle.plant_params()
+        u0_model = np.array([model.mass_kg * model.gravity_m_s2, 0.0, 0.0, start.yaw_rad])
+        estimation = SimulatedEstimation(
+            scenario, config, np.random.default_rng([seed, 1]), x, u0_model, n, record_nees
+        )
+    pn = scenario.process_noise
+    truth_rng = np.random.default_rng([seed, 2])
+    truth_noise = (
+        pn.acceleration_m_s2_per_rt_hz * math.sqrt(h),
+        pn.euler_acceleration_rad_s2_per_rt_hz * math.sqrt(h),
+        pn.disturbance_m_s2_per_rt_s * math.sqrt(h),
+    )
+    noisy_truth_dynamics = any(truth_noise)
+    w_walk = np.zeros(3)  # the random-walk part of the external acceleration (process_noise)
     hte_every = max(1, round(config.control.rate_hz / scenario.sensors.attitude.rate_hz))
 
     cols = {
@@ -114,14 +140,22 @@ def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepR
     for k in range(n):
         t = k * dt
         ref_now = trajectory.sample(t)
-        x_seen = x + sig * rng.standard_normal(12)
-        state = VehicleState.from_vector(t, x_seen)
+        if estimation is not None:
+            estimation.sense(t, x)
+            state = estimation.estimate(t, x, wind(t) + w_walk)
+            x_seen = state.vector()
+        else:
+            x_seen = x + sig * rng.standard_normal(12)
+            state = VehicleState.from_vector(t, x_seen)
         ref_ahead = trajectory.sample(t + law.lookahead_s) if law.lookahead_s > 0.0 else ref_now
         cmd = law.command(state, ref_ahead)
         tmap = thrust_map(config, hover_est.hover_thrust)
         thrust_norm = tmap.normalise(cmd.thrust_n)
         u_true = np.array([true_thrust.newtons(thrust_norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad])
         delay.push(t, u_true)
+        if estimation is not None:
+            u_model = [tmap.newtons(thrust_norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad]
+            estimation.command_sent(t, np.array(u_model))
 
         t_col[k] = t
         phase_col[k] = PHASE_CODES[ref_now.phase]
@@ -146,12 +180,26 @@ def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepR
 
         for i in range(substeps):
             ts = t + i * h
+            if estimation is not None and i > 0:
+                estimation.sense(ts, x)
             u = delay.applied(ts)
 
-            def f(tt: float, xx: FloatArray, u: FloatArray = u) -> FloatArray:
-                return plant_derivative(tt, xx, u, plant, wind)
+            if noisy_truth_dynamics:
+
+                def f(tt: float, xx: FloatArray, u: FloatArray = u, w0: FloatArray = w_walk) -> FloatArray:
+                    return plant_derivative(tt, xx, u, plant, lambda t_: wind(t_) + w0)
+
+            else:
+
+                def f(tt: float, xx: FloatArray, u: FloatArray = u) -> FloatArray:
+                    return plant_derivative(tt, xx, u, plant, wind)
 
             x = rk4_step(f, ts, x, h)
+            if noisy_truth_dynamics:
+                # White noise on the accelerations, integrated over the step: the W of eq. 10.
+                x[VEL] += truth_noise[0] * truth_rng.standard_normal(3)
+                x[EUL_RATE] += truth_noise[1] * truth_rng.standard_normal(3)
+                w_walk = w_walk + truth_noise[2] * truth_rng.standard_normal(3)
 
         if hte_on and k % hte_every == 0:
             u = delay.applied(t + dt)
@@ -198,6 +246,24 @@ def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepR
                 extra.update({f"step_{name}_{k}": v for k, v in figs.items()})
     if diverged_at is not None:
         extra["diverged_at_s"] = diverged_at
+    est_record = estimation.record() if estimation is not None else None
+    if est_record is not None:
+        settled = est_record.t_s >= scenario.settle_s
+        err = est_record.position_error_m[settled]
+        health = est_record.health
+        extra.update(
+            {
+                "estimate_position_rms_m": float(np.sqrt(np.mean(err**2))) if len(err) else math.nan,
+                "position_nis_mean": float(np.nanmean(est_record.position_nis))
+                if len(est_record.position_nis)
+                else math.nan,
+                "attitude_nis_mean": float(np.nanmean(est_record.attitude_nis))
+                if len(est_record.attitude_nis)
+                else math.nan,
+                "position_fixes_accepted": float(health.position_accepted),
+                "position_fixes_rejected": float(health.position_rejected),
+            }
+        )
     metrics = replace(metrics, extra=extra)
     return LockstepResult(
         record=record,
@@ -205,4 +271,5 @@ def run_lockstep(scenario: Scenario, config: Config, seed: int = 0) -> LockstepR
         wall_time_s=wall,
         realtime_factor=extra["realtime_factor"],
         diverged_at_s=diverged_at,
+        estimation=est_record,
     )

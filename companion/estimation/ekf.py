@@ -1,0 +1,510 @@
+"""The extended Kalman filter of eq. 10: textbook kernels, and a multi-rate filter with delays and gating.
+
+Kernels (pure functions, FilterPy's symbols ``x, P, F, H, Q, R, K``): :func:`predict_covariance`,
+:func:`gain_and_nis`, :func:`joseph_update`. The filter object :class:`ExtendedKalmanFilter` adds what the
+paper is silent about:
+
+* **Inputs with a delay.** ``set_input(t, u)`` records the command *issued* at t; the model propagates with
+  the command acting on the vehicle, i.e. the one issued ``delay_s`` earlier (the semantics of
+  :class:`companion.dynamics.CommandDelay`), switching exactly where it matures.
+* **Delayed / out-of-sequence measurements.** Every predict and update leaves a node (t, x, P, measurement)
+  in a short history. A measurement older than the filter's time is applied at its own time: the filter
+  rewinds to the last node at or before it, applies it, and re-propagates through the later nodes,
+  re-applying their measurements. The breakpoints are the same as on time, so the result is the same as
+  processing it on time (to round-off). A measurement older than the history is refused and counted.
+* **Gating.** A measurement whose normalised innovation squared (NIS, Mahalanobis distance squared) exceeds
+  the gate is rejected and counted. The default gate carries the paper's 3.5-sigma rule to k dimensions:
+  the chi-square(k) quantile with the same tail probability as |N(0, 1)| > 3.5 (4.65e-4), i.e. 17.8 for a
+  position fix (k = 3), 24.1 for attitude + body rates (k = 6).
+* **Refusals.** Non-finite inputs, measurements or covariances are refused and counted, never propagated.
+* **Health.** :meth:`ExtendedKalmanFilter.health` returns covariance trace, NIS statistics, the age of the
+  last fix and the counters, for the executive's failsafes.
+
+Counters and NIS statistics describe each measurement as it *arrived*; replays re-evaluate the gate of the
+measurements they re-apply (as on-time processing would) without counting them again.
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy.linalg.lapack import dposv
+from scipy.special import chdtri, erfc
+
+from companion.dynamics import PlantParams
+from companion.estimation.models import (
+    DIST,
+    N_STATE_DISTURBANCE,
+    YAW_STATE,
+    ProcessNoise,
+    StepCoefficients,
+    attitude_jacobian,
+    attitude_measurement,
+    attitude_residual,
+    position_jacobian,
+    process_noise_covariance,
+    state_size,
+    step_coefficients,
+    transition,
+    wrap,
+)
+from companion.state import N_INPUT, N_STATE, POS, VEL, VehicleState
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Times closer than this are the same instant, s (float round-off of t = k dt, as in CommandDelay).
+TIME_EPS_S = 1e-9
+_NIS_WINDOW = 50
+
+
+# --- kernels -----------------------------------------------------------------------------------------
+
+
+def predict_covariance(P: FloatArray, F: FloatArray, Q: FloatArray) -> FloatArray:
+    """Return the predicted covariance F P F^T + Q, shape (n, n), exactly symmetric."""
+    P_new: FloatArray = F @ P @ F.T
+    P_new += Q
+    # Round-off makes F P F^T slightly asymmetric; left alone the asymmetry grows and P loses definiteness.
+    P_new += P_new.T
+    P_new *= 0.5
+    return P_new
+
+
+def gain_and_nis(P: FloatArray, H: FloatArray, R: FloatArray, y: FloatArray) -> tuple[FloatArray, float]:
+    """Return (Kalman gain K = P H^T S^-1 (n, m), NIS = y^T S^-1 y) with S = H P H^T + R.
+
+    NIS is NaN (and K meaningless) when S is not positive definite.
+    """
+    PHt = P @ H.T
+    S = H @ PHt + R
+    m, n = H.shape
+    rhs = np.empty((m, n + 1))
+    rhs[:, 0] = y
+    rhs[:, 1:] = PHt.T
+    # Cholesky solve (S is symmetric positive definite) against [y | H P] at once: no explicit S^-1, and
+    # LAPACK's dposv directly is ~3x cheaper than numpy.linalg.solve at 3x3 / 6x6.
+    _, sol, info = dposv(S, rhs)
+    if info != 0:
+        return np.zeros((n, m)), math.nan
+    nis = float(y @ sol[:, 0])
+    K: FloatArray = sol[:, 1:].T
+    return K, nis
+
+
+def joseph_update(
+    x: FloatArray, P: FloatArray, y: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Return the updated (x + K y, (I - K H) P (I - K H)^T + K R K^T), the latter exactly symmetric."""
+    x_new: FloatArray = x + K @ y
+    I_KH = _identity(P.shape[0]) - K @ H
+    # Joseph form: stays symmetric PSD under round-off and for any gain, unlike (I - K H) P.
+    P_new: FloatArray = I_KH @ P @ I_KH.T
+    P_new += K @ R @ K.T
+    P_new += P_new.T
+    P_new *= 0.5
+    return x_new, P_new
+
+
+_IDENTITIES: dict[int, FloatArray] = {}
+
+
+def _identity(n: int) -> FloatArray:
+    eye = _IDENTITIES.get(n)
+    if eye is None:
+        eye = _IDENTITIES[n] = np.eye(n)
+        eye.setflags(write=False)
+    return eye
+
+
+def gate_threshold(gate_sigma: float, dof: int) -> float:
+    """Return the NIS gate for a dof-dimensional measurement with the tail probability of a gate_sigma rule.
+
+    P(|N(0,1)| > gate_sigma) = erfc(gate_sigma / sqrt 2); the gate is the chi-square(dof) quantile that
+    leaves the same probability above it (dof = 1 gives gate_sigma^2 back).
+    """
+    return float(chdtri(dof, erfc(gate_sigma / math.sqrt(2.0))))
+
+
+# --- the filter ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EkfSettings:
+    """What the filter is built from: the model, its noises, the gate, the history."""
+
+    model: PlantParams
+    noise: ProcessNoise
+    disturbance_states: bool = True
+    #: Gate in the paper's sigma units (see gate_threshold); math.inf disables gating.
+    gate_sigma: float = 3.5
+    #: How far back delayed measurements are accepted, s.
+    history_s: float = 0.3
+    #: Longest single prediction step, s (longer intervals are split so the linearisation stays local).
+    max_step_s: float = 0.02
+
+
+class Outcome(enum.Enum):
+    """What became of a measurement handed to the filter."""
+
+    ACCEPTED = "accepted"
+    REJECTED_GATE = "rejected_gate"
+    REJECTED_NON_FINITE = "rejected_non_finite"
+    REJECTED_TOO_OLD = "rejected_too_old"
+
+
+class Sensor(enum.Enum):
+    """The filter's measurement kinds."""
+
+    POSITION = "position"
+    ATTITUDE = "attitude"
+
+
+@dataclass(frozen=True)
+class _Measurement:
+    sensor: Sensor
+    t_s: float
+    z: FloatArray
+    R: FloatArray
+
+
+@dataclass
+class _Node:
+    """The filter after a predict to ``t_s`` and, if ``measurement`` is set, its update."""
+
+    t_s: float
+    x: FloatArray
+    P: FloatArray
+    measurement: _Measurement | None
+    accepted: bool = False
+
+
+@dataclass
+class _SensorStats:
+    accepted: int = 0
+    rejected: int = 0
+    too_old: int = 0
+    consecutive_rejections: int = 0
+    last_accepted_t_s: float = -math.inf
+    last_nis: float = math.nan
+    window: deque[float] = field(default_factory=lambda: deque(maxlen=_NIS_WINDOW))
+
+
+@dataclass(frozen=True)
+class EstimatorHealth:
+    """The filter's self-assessment at ``t_s``, for the executive's failsafes (counters since start)."""
+
+    t_s: float
+    #: trace(P) over all states (mixed units: a divergence alarm, not a physical figure).
+    covariance_trace: float
+    #: sqrt of the largest position variance, m; and of the largest velocity variance, m/s.
+    position_sigma_m: float
+    velocity_sigma_m_s: float
+    #: Time since the last accepted position fix / attitude sample was valid, s (inf if none yet).
+    last_fix_age_s: float
+    last_attitude_age_s: float
+    #: NIS of the last position fix (chi-square, 3 dof) and its mean over the last 50 fixes; same for
+    #: attitude (6 dof).
+    position_nis: float
+    position_nis_mean: float
+    attitude_nis: float
+    attitude_nis_mean: float
+    position_accepted: int
+    position_rejected: int
+    position_too_old: int
+    consecutive_position_rejections: int
+    attitude_accepted: int
+    attitude_rejected: int
+    attitude_too_old: int
+    non_finite_inputs: int
+    non_finite_measurements: int
+    #: Rewind-and-re-propagate passes run for delayed measurements or late inputs.
+    replays: int
+    #: x and P finite and P's diagonal positive.
+    finite: bool
+
+
+class ExtendedKalmanFilter:
+    """Multi-rate EKF over eq. 1 + eq. 2 with delayed inputs and measurements (see the module docstring).
+
+    Pure: time is passed in, nothing is read from a clock. State layout: companion.state (+ DIST).
+    """
+
+    def __init__(
+        self, settings: EkfSettings, t0_s: float, x0: npt.ArrayLike, P0: npt.ArrayLike, u0: npt.ArrayLike
+    ) -> None:
+        n = state_size(settings.disturbance_states)
+        x = np.asarray(x0, dtype=np.float64).copy()
+        P = np.asarray(P0, dtype=np.float64).copy()
+        u = np.asarray(u0, dtype=np.float64).copy()
+        if x.shape != (n,) or P.shape != (n, n) or u.shape != (N_INPUT,):
+            raise ValueError(
+                f"x0 must be ({n},), P0 ({n}, {n}), u0 ({N_INPUT},); got {x.shape}, {P.shape}, {u.shape}"
+            )
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P)) and np.all(np.isfinite(u))):
+            raise ValueError("x0, P0 and u0 must be finite")
+        self.settings = settings
+        self.n = n
+        self._delay_s = settings.model.attitude.delay_s
+        self._t = float(t0_s)
+        self._x = x
+        self._P = 0.5 * (P + P.T)
+        # Applied-input log: action times (issue time + delay) and values; the first entry is u0, forever.
+        self._u_times: list[float] = [-math.inf]
+        self._u_values: list[FloatArray] = [u]
+        self._nodes: list[_Node] = [_Node(self._t, self._x, self._P, None)]
+        self._steps: dict[float, tuple[StepCoefficients, FloatArray]] = {}
+        self._H_position = position_jacobian(n)
+        self._gates = {
+            Sensor.POSITION: gate_threshold(settings.gate_sigma, 3),
+            Sensor.ATTITUDE: gate_threshold(settings.gate_sigma, 6),
+        }
+        self._stats = {Sensor.POSITION: _SensorStats(), Sensor.ATTITUDE: _SensorStats()}
+        self.non_finite_inputs = 0
+        self.non_finite_measurements = 0
+        self.replays = 0
+        #: NIS of the last measurement handed in (NaN if it was refused before gating).
+        self.last_nis = math.nan
+
+    # --- read-outs ---------------------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Return the time of the current estimate, s."""
+        return self._t
+
+    @property
+    def x(self) -> FloatArray:
+        """Return a copy of the state estimate, shape (n,)."""
+        return self._x.copy()
+
+    @property
+    def P(self) -> FloatArray:  # noqa: N802 (the textbook symbol)
+        """Return a copy of the estimate's covariance, shape (n, n)."""
+        return self._P.copy()
+
+    def state(self) -> VehicleState:
+        """Return the estimate as the controller's VehicleState, disturbance filled from the DIST states."""
+        w = self._x[DIST] if self.n == N_STATE_DISTURBANCE else None
+        return VehicleState.from_vector(self._t, self._x[:N_STATE], w)
+
+    def health(self) -> EstimatorHealth:
+        """Return the filter's health record at its current time."""
+        pos, att = self._stats[Sensor.POSITION], self._stats[Sensor.ATTITUDE]
+        diag = np.diag(self._P)
+        finite = bool(np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P)) and np.all(diag > 0.0))
+
+        def mean(w: deque[float]) -> float:
+            return float(sum(w) / len(w)) if w else math.nan
+
+        return EstimatorHealth(
+            t_s=self._t,
+            covariance_trace=float(np.sum(diag)),
+            position_sigma_m=math.sqrt(max(float(np.max(diag[POS])), 0.0)),
+            velocity_sigma_m_s=math.sqrt(max(float(np.max(diag[VEL])), 0.0)),
+            last_fix_age_s=self._t - pos.last_accepted_t_s,
+            last_attitude_age_s=self._t - att.last_accepted_t_s,
+            position_nis=pos.last_nis,
+            position_nis_mean=mean(pos.window),
+            attitude_nis=att.last_nis,
+            attitude_nis_mean=mean(att.window),
+            position_accepted=pos.accepted,
+            position_rejected=pos.rejected,
+            position_too_old=pos.too_old,
+            consecutive_position_rejections=pos.consecutive_rejections,
+            attitude_accepted=att.accepted,
+            attitude_rejected=att.rejected,
+            attitude_too_old=att.too_old,
+            non_finite_inputs=self.non_finite_inputs,
+            non_finite_measurements=self.non_finite_measurements,
+            replays=self.replays,
+            finite=finite,
+        )
+
+    # --- inputs and prediction ---------------------------------------------------------------------
+
+    def set_input(self, t_s: float, u: npt.ArrayLike) -> bool:
+        """Record the input U issued at t_s (acting from t_s + delay); return False if refused (non-finite).
+
+        Inputs must be recorded in time order. One that takes effect before the filter's time (issued late)
+        rewinds the filter and re-propagates with it.
+        """
+        uu = np.asarray(u, dtype=np.float64)
+        if uu.shape != (N_INPUT,) or not (math.isfinite(t_s) and np.all(np.isfinite(uu))):
+            self.non_finite_inputs += 1
+            return False
+        t_act = t_s + self._delay_s
+        # Out-of-order issue times are placed at the end anyway: the newest command wins from its time on.
+        t_act = max(t_act, self._u_times[-1])
+        self._u_times.append(t_act)
+        self._u_values.append(uu.copy())
+        if t_act < self._t - TIME_EPS_S:
+            self._replay_from(t_act, None)
+        return True
+
+    def predict(self, t_s: float) -> None:
+        """Propagate the estimate to t_s with the inputs acting over the interval (no-op unless later)."""
+        if not math.isfinite(t_s) or t_s <= self._t + TIME_EPS_S:
+            return
+        self._propagate(t_s)
+        self._nodes.append(_Node(self._t, self._x, self._P, None))
+        self._prune()
+
+    def _step(self, h: float) -> tuple[StepCoefficients, FloatArray]:
+        cached = self._steps.get(h)
+        if cached is None:
+            if len(self._steps) > 256:  # a handful of distinct step lengths recur; bound the cache anyway
+                self._steps.clear()
+            cached = (
+                step_coefficients(self.settings.model, h, self.n),
+                process_noise_covariance(self.settings.noise, h, self.n),
+            )
+            self._steps[h] = cached
+        return cached
+
+    def _propagate(self, t_to: float) -> None:
+        """Advance x, P from the filter's time to t_to, switching inputs exactly where they take effect."""
+        times = self._u_times
+        t = self._t
+        x, P = self._x, self._P
+        model, max_step = self.settings.model, self.settings.max_step_s
+        while t_to - t > TIME_EPS_S:
+            i = bisect.bisect_right(times, t + TIME_EPS_S) - 1  # the input acting from t on
+            u = self._u_values[i]
+            seg_end = times[i + 1] if i + 1 < len(times) and times[i + 1] < t_to - TIME_EPS_S else t_to
+            while seg_end - t > TIME_EPS_S:
+                h = seg_end - t
+                if h > max_step:
+                    # Equal pieces, so the linearisation stays local without leaving a sliver at the end.
+                    h = h / math.ceil(h / max_step - 1e-12)
+                coefficients, Q = self._step(h)
+                x, F = transition(x, u, model, coefficients)
+                x[YAW_STATE] = wrap(float(x[YAW_STATE]))
+                P = predict_covariance(P, F, Q)
+                t = seg_end if seg_end - (t + h) <= TIME_EPS_S else t + h
+        self._t, self._x, self._P = t_to, x, P
+
+    # --- measurements ------------------------------------------------------------------------------
+
+    def update_position(self, t_meas_s: float, p_m: npt.ArrayLike, R_m2: npt.ArrayLike) -> Outcome:
+        """Fuse a camera position fix (ENU, m) valid at t_meas_s with covariance R_m2 (3x3, m^2)."""
+        return self._measure(Sensor.POSITION, t_meas_s, p_m, R_m2, 3)
+
+    def update_attitude(
+        self, t_meas_s: float, euler_rad: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, R: npt.ArrayLike
+    ) -> Outcome:
+        """Fuse the autopilot's (roll, pitch, yaw) and body rates (FLU, rad/s) valid at t_meas_s; R is 6x6."""
+        z = np.concatenate(
+            [np.asarray(euler_rad, dtype=np.float64), np.asarray(body_rates_rad_s, dtype=np.float64)]
+        )
+        return self._measure(Sensor.ATTITUDE, t_meas_s, z, R, 6)
+
+    def _measure(
+        self, sensor: Sensor, t_s: float, z_in: npt.ArrayLike, R_in: npt.ArrayLike, m: int
+    ) -> Outcome:
+        z = np.asarray(z_in, dtype=np.float64).copy()
+        R = np.asarray(R_in, dtype=np.float64).copy()
+        stats = self._stats[sensor]
+        if (
+            z.shape != (m,)
+            or R.shape != (m, m)
+            or not math.isfinite(t_s)
+            or not np.all(np.isfinite(z))
+            or not np.all(np.isfinite(R))
+        ):
+            self.non_finite_measurements += 1
+            self.last_nis = math.nan
+            return Outcome.REJECTED_NON_FINITE
+        meas = _Measurement(sensor, float(t_s), z, R)
+        if t_s < self._t - TIME_EPS_S:
+            if t_s < self._nodes[0].t_s - TIME_EPS_S:
+                stats.too_old += 1
+                self.last_nis = math.nan
+                return Outcome.REJECTED_TOO_OLD
+            accepted, nis = self._replay_from(t_s, meas)
+        else:
+            self.predict(t_s)
+            accepted, nis = self._apply(meas)
+            self._nodes.append(_Node(self._t, self._x, self._P, meas, accepted))
+            self._prune()
+        self.last_nis = stats.last_nis = nis
+        stats.window.append(nis)
+        if accepted:
+            stats.accepted += 1
+            stats.consecutive_rejections = 0
+            stats.last_accepted_t_s = max(stats.last_accepted_t_s, t_s)
+            return Outcome.ACCEPTED
+        stats.rejected += 1
+        stats.consecutive_rejections += 1
+        return Outcome.REJECTED_GATE
+
+    def _apply(self, meas: _Measurement) -> tuple[bool, float]:
+        """Gate and fuse ``meas`` into x, P (the filter is at meas.t_s); return (accepted, NIS)."""
+        x, P = self._x, self._P
+        if meas.sensor is Sensor.POSITION:
+            H = self._H_position
+            y = meas.z - x[POS]
+        else:
+            H = attitude_jacobian(x)
+            y = attitude_residual(meas.z, attitude_measurement(x))
+        K, nis = gain_and_nis(P, H, meas.R, y)
+        if not (nis <= self._gates[meas.sensor]):  # also refuses a NaN NIS (singular S)
+            return False, nis
+        x, P = joseph_update(x, P, y, K, H, meas.R)
+        x[YAW_STATE] = wrap(float(x[YAW_STATE]))
+        self._x, self._P = x, P
+        return True, nis
+
+    # --- history -----------------------------------------------------------------------------------
+
+    def _replay_from(self, t_s: float, meas: _Measurement | None) -> tuple[bool, float]:
+        """Rewind to the last node at or before t_s, apply ``meas`` there, re-propagate to the present.
+
+        Returns (accepted, NIS) of ``meas`` (True, nan when there is none).
+        """
+        self.replays += 1
+        nodes = self._nodes
+        times = [nd.t_s for nd in nodes]
+        j = max(bisect.bisect_right(times, t_s + TIME_EPS_S) - 1, 0)
+        later = nodes[j + 1 :]
+        del nodes[j + 1 :]
+        start = nodes[j]
+        self._t, self._x, self._P = start.t_s, start.x, start.P
+        accepted, nis = True, math.nan
+        if meas is not None:
+            if meas.t_s > self._t + TIME_EPS_S:
+                self._propagate(meas.t_s)
+                nodes.append(_Node(self._t, self._x, self._P, None))
+            accepted, nis = self._apply(meas)
+            nodes.append(_Node(self._t, self._x, self._P, meas, accepted))
+        for node in later:
+            if node.t_s > self._t + TIME_EPS_S:
+                self._propagate(node.t_s)
+            if node.measurement is not None:
+                ok, _ = self._apply(node.measurement)
+                nodes.append(_Node(self._t, self._x, self._P, node.measurement, ok))
+            else:
+                nodes.append(_Node(self._t, self._x, self._P, None))
+        self._prune()
+        return accepted, nis
+
+    def _prune(self) -> None:
+        """Drop nodes and inputs older than the history window (keeping the one that starts it)."""
+        nodes = self._nodes
+        horizon = self._t - self.settings.history_s
+        k = 0
+        while k + 1 < len(nodes) and nodes[k + 1].t_s <= horizon:
+            k += 1
+        if k:
+            del nodes[:k]
+        t0 = nodes[0].t_s
+        times = self._u_times
+        i = bisect.bisect_right(times, t0 + TIME_EPS_S) - 1  # the input acting at the oldest node
+        if i > 0:
+            del times[:i]
+            del self._u_values[:i]

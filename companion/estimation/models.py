@@ -1,0 +1,327 @@
+"""Process and measurement models of the EKF (eq. 10): f from eq. 1 + eq. 2, h for camera and autopilot.
+
+State layout: the 12 states of :mod:`companion.state` (``POS, VEL, EUL, EUL_RATE``), optionally followed by
+three disturbance-acceleration states ``DIST`` (ENU, m/s^2, a random walk) so that a constant push such as
+wind is estimated and cancelled. Input: ``U = [u1_N, roll_ref, pitch_ref, yaw_ref]`` (ENU/FLU), the input
+*acting on the vehicle* (a pure attitude delay is the filter's business, not the model's).
+
+Discretisation (the filter's ``x_{k+1} = F_d(x_k, u_k)``, input held over the step):
+
+* eq. 2 is linear, so the attitude part is stepped *exactly* (zero-order hold), with the same coefficients
+  as the controller's delay predictor (:func:`companion.control.full_order.attitude_transition`);
+* eq. 1 by the trapezoid rule on the thrust acceleration (between the attitude at both ends of the step) and
+  Crank-Nicolson on the linear drag — the controller's :func:`~companion.control.full_order.predict_state`
+  exactly; at 10 ms steps its error is micrometres, far below the process noise;
+* the Jacobian ``F = dF_d/dx`` is the exact derivative of that map (tested against finite differences).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.control.full_order import attitude_transition
+from companion.dynamics import PlantParams, plant_derivative
+from companion.state import EUL, EUL_RATE, N_STATE, PITCH, POS, ROLL, U_THRUST, VEL, YAW
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Disturbance-acceleration states (ENU, m/s^2), present when the filter has 15 states.
+DIST = slice(N_STATE, N_STATE + 3)
+N_STATE_DISTURBANCE = N_STATE + 3
+#: Index of yaw in the state vector (its residuals and its value are wrapped).
+YAW_STATE = EUL.start + YAW
+#: Rows of the attitude measurement z = [euler (3), body rates (3)].
+Z_EULER = slice(0, 3)
+Z_BODY_RATES = slice(3, 6)
+N_ATTITUDE_MEASUREMENT = 6
+N_POSITION_MEASUREMENT = 3
+
+_TWO_PI = 2.0 * math.pi
+
+
+def state_size(disturbance_states: bool) -> int:
+    """Return the length of the filter's state vector: 12, or 15 with disturbance states."""
+    return N_STATE_DISTURBANCE if disturbance_states else N_STATE
+
+
+def wrap(angle_rad: float) -> float:
+    """Return the angle wrapped into [-pi, pi), rad (scalar fast path of frames.wrap_angle)."""
+    return (angle_rad + math.pi) % _TWO_PI - math.pi
+
+
+# --- continuous model --------------------------------------------------------------------------------
+
+
+def process_derivative(x: FloatArray, u: FloatArray, model: PlantParams) -> FloatArray:
+    """Return dX/dt of eq. 1 + eq. 2 (the plant of companion.dynamics), disturbance states held constant.
+
+    ``x`` has 12 or 15 elements; with 15 the disturbance acts as the plant's wind.
+    """
+    n = x.shape[0]
+    w = x[DIST].copy() if n == N_STATE_DISTURBANCE else np.zeros(3)
+    out = np.zeros(n)
+    out[:N_STATE] = plant_derivative(0.0, x[:N_STATE], u, model, lambda _t: w)
+    return out
+
+
+def thrust_axis_and_jacobian(
+    roll: float, pitch: float, yaw: float
+) -> tuple[tuple[float, float, float], tuple[tuple[float, float, float], ...]]:
+    """Return eq. 1's thrust axis R e3 and its 3x3 Jacobian in (roll, pitch, yaw) as nested tuples."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    axis = (sy * sr + cy * cr * sp, -cy * sr + sy * cr * sp, cr * cp)
+    jac = (
+        (sy * cr - cy * sr * sp, cy * cr * cp, cy * sr - sy * cr * sp),
+        (-cy * cr - sy * sr * sp, sy * cr * cp, sy * sr + cy * cr * sp),
+        (-sr * cp, -cr * sp, 0.0),
+    )
+    return axis, jac
+
+
+def process_jacobian(x: FloatArray, u: FloatArray, model: PlantParams) -> FloatArray:
+    """Return A = d(process_derivative)/dX, shape (n, n), analytic."""
+    n = x.shape[0]
+    A = np.zeros((n, n))
+    A[POS, VEL] = np.eye(3)
+    kd = model.drag_n_per_m_s / model.mass_kg
+    A[VEL, VEL] = -kd * np.eye(3)
+    _, jac = thrust_axis_and_jacobian(float(x[6]), float(x[7]), float(x[8]))
+    A[VEL, EUL] = (float(u[U_THRUST]) / model.mass_kg) * np.asarray(jac)
+    if n == N_STATE_DISTURBANCE:
+        A[VEL, DIST] = np.eye(3)
+    A[EUL, EUL_RATE] = np.eye(3)
+    att = model.attitude
+    for i in range(3):
+        T, d = att.time_constant_s[i], att.damping[i]
+        # eq. 2: eta'' = (eta_ref - eta - 2 d T eta') / T^2; the wrap of the yaw error has slope 1.
+        A[EUL.start + i, EUL.start + i] = 0.0
+        A[EUL_RATE.start + i, EUL.start + i] = -1.0 / (T * T)
+        A[EUL_RATE.start + i, EUL_RATE.start + i] = -2.0 * d / T
+    return A
+
+
+# --- discrete model ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepCoefficients:
+    """Everything of one step length h that does not depend on the state (eq. 2's exact ZOH, F's constants)."""
+
+    h_s: float
+    #: Per axis (roll, pitch, yaw): (phi11, phi12, phi21, phi22, gamma1, gamma2) of eq. 2 over h.
+    attitude: tuple[tuple[float, float, float, float, float, float], ...]
+    #: F with its state-independent entries filled (position/velocity rows vs attitude left zero), (n, n).
+    F_template: FloatArray
+
+
+def step_coefficients(model: PlantParams, h_s: float, n: int) -> StepCoefficients:
+    """Return the state-independent part of one step of h_s seconds for an n-state filter."""
+    att = model.attitude
+    coeffs = tuple(attitude_transition(att.time_constant_s[i], att.damping[i], h_s) for i in range(3))
+    k = 0.5 * model.drag_n_per_m_s / model.mass_kg * h_s
+    c = 1.0 / (1.0 + k)
+    dvv = (1.0 - k) * c  # Crank-Nicolson on the drag: v1 = v0 (1 - k) / (1 + k) + ...
+    F = np.zeros((n, n))
+    for i in range(3):
+        p, v, e, r = POS.start + i, VEL.start + i, EUL.start + i, EUL_RATE.start + i
+        a11, a12, a21, a22, _, _ = coeffs[i]
+        F[p, p] = 1.0
+        F[p, v] = 0.5 * h_s * (1.0 + dvv)
+        F[v, v] = dvv
+        F[e, e], F[e, r], F[r, e], F[r, r] = a11, a12, a21, a22
+        if n == N_STATE_DISTURBANCE:
+            w = DIST.start + i
+            F[p, w] = 0.5 * h_s * h_s * c
+            F[v, w] = h_s * c
+            F[w, w] = 1.0
+    return StepCoefficients(h_s=h_s, attitude=coeffs, F_template=F)
+
+
+_ATTITUDE_COLUMNS = slice(EUL.start, EUL_RATE.stop)
+
+
+def transition(
+    x: FloatArray, u: FloatArray, model: PlantParams, coefficients: StepCoefficients
+) -> tuple[FloatArray, FloatArray]:
+    """Return (x after a step of ``coefficients.h_s`` with u held, F = its Jacobian in x), (n,), (n, n).
+
+    eq. 2 exactly; eq. 1 by trapezoids on thrust, Crank-Nicolson on drag (see the module docstring).
+    The yaw reference is taken the short way round from the current yaw, as in eq. 2's wrapped error.
+    """
+    n = x.shape[0]
+    xs = x.tolist()
+    px, py, pz, vx, vy, vz, r0, p0, y0, rd0, pd0, yd0 = xs[:N_STATE]
+    wx, wy, wz = xs[N_STATE:] if n == N_STATE_DISTURBANCE else (0.0, 0.0, 0.0)
+    u1, r_ref, p_ref, y_ref = u.tolist()
+    y_ref = y0 + wrap(y_ref - y0)  # d(y_ref)/d(yaw) = 0 away from the branch cut
+    h = coefficients.h_s
+    a11r, a12r, a21r, a22r, g1r, g2r = coefficients.attitude[0]
+    a11p, a12p, a21p, a22p, g1p, g2p = coefficients.attitude[1]
+    a11y, a12y, a21y, a22y, g1y, g2y = coefficients.attitude[2]
+    r1 = a11r * r0 + a12r * rd0 + g1r * r_ref
+    p1 = a11p * p0 + a12p * pd0 + g1p * p_ref
+    y1 = a11y * y0 + a12y * yd0 + g1y * y_ref
+
+    m = model.mass_kg
+    fm = u1 / m
+    (t0x, t0y, t0z), J0 = thrust_axis_and_jacobian(r0, p0, y0)
+    (t1x, t1y, t1z), J1 = thrust_axis_and_jacobian(r1, p1, y1)
+    k = 0.5 * model.drag_n_per_m_s / m * h
+    c = 1.0 / (1.0 + k)
+    dvv = (1.0 - k) * c
+    hc = h * c
+    hh = 0.5 * h
+    nvx = vx * dvv + hc * (0.5 * fm * (t0x + t1x) + wx)
+    nvy = vy * dvv + hc * (0.5 * fm * (t0y + t1y) + wy)
+    nvz = vz * dvv + hc * (0.5 * fm * (t0z + t1z) - model.gravity_m_s2 + wz)
+    out = [
+        px + hh * (vx + nvx),
+        py + hh * (vy + nvy),
+        pz + hh * (vz + nvz),
+        nvx,
+        nvy,
+        nvz,
+        r1,
+        p1,
+        y1,
+        a21r * r0 + a22r * rd0 + g2r * r_ref,
+        a21p * p0 + a22p * pd0 + g2p * p_ref,
+        a21y * y0 + a22y * yd0 + g2y * y_ref,
+    ]
+    if n == N_STATE_DISTURBANCE:
+        out += [wx, wy, wz]
+
+    # dv1/d(euler0, rates0) = (h/2)(u1/m) c [J(eta0) + J(eta1) Phi11, J(eta1) Phi12]: thrust at both ends,
+    # the end attitude through eq. 2's transition; the position rows are h/2 times these.
+    g = 0.5 * hc * fm
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J0
+    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = J1
+    ga, gb, gc = g * a11r, g * a11p, g * a11y
+    gd, ge, gf = g * a12r, g * a12p, g * a12y
+    B = np.array(
+        [
+            [g * j00 + ga * k00, g * j01 + gb * k01, g * j02 + gc * k02, gd * k00, ge * k01, gf * k02],
+            [g * j10 + ga * k10, g * j11 + gb * k11, g * j12 + gc * k12, gd * k10, ge * k11, gf * k12],
+            [g * j20 + ga * k20, g * j21 + gb * k21, g * j22 + gc * k22, gd * k20, ge * k21, gf * k22],
+        ]
+    )
+    F = coefficients.F_template.copy()
+    F[VEL, _ATTITUDE_COLUMNS] = B
+    F[POS, _ATTITUDE_COLUMNS] = hh * B
+    return np.array(out), F
+
+
+@dataclass(frozen=True)
+class ProcessNoise:
+    """Continuous white-noise power spectral densities driving the model (the W of eq. 10)."""
+
+    #: Acceleration noise on each velocity axis, (m/s^2)^2/Hz.
+    acceleration_psd: float
+    #: Euler-angle acceleration noise on each attitude-rate state, (rad/s^2)^2/Hz.
+    euler_acceleration_psd: float
+    #: Random-walk rate of each disturbance state, (m/s^2)^2/s.
+    disturbance_psd: float = 0.0
+
+
+def process_noise_covariance(noise: ProcessNoise, h_s: float, n: int) -> FloatArray:
+    """Return the discrete Q of one step h_s for integrator chains driven by the white noises, shape (n, n).
+
+    p <- v <- (accel noise + w <- w noise) and euler <- rate <- (euler-accel noise): the closed forms of
+    ``int_0^h e^{A s} G q G^T e^{A^T s} ds`` for the chains; the small couplings through drag, thrust and
+    eq. 2's feedback are left to F (they are O(h) smaller and F carries them into P over the next steps).
+    """
+    h, h2, h3 = h_s, h_s**2, h_s**3
+    Q = np.zeros((n, n))
+    qa, qe = noise.acceleration_psd, noise.euler_acceleration_psd
+    for i in range(3):
+        p, v, e, r = POS.start + i, VEL.start + i, EUL.start + i, EUL_RATE.start + i
+        Q[p, p], Q[p, v], Q[v, p], Q[v, v] = qa * h3 / 3.0, qa * h2 / 2.0, qa * h2 / 2.0, qa * h
+        Q[e, e], Q[e, r], Q[r, e], Q[r, r] = qe * h3 / 3.0, qe * h2 / 2.0, qe * h2 / 2.0, qe * h
+    if n == N_STATE_DISTURBANCE:
+        qw = noise.disturbance_psd
+        h4, h5 = h_s**4, h_s**5
+        for i in range(3):
+            p, v, w = POS.start + i, VEL.start + i, DIST.start + i
+            # Triple integrator p <- v <- w <- white noise.
+            Q[p, p] += qw * h5 / 20.0
+            Q[p, v] += qw * h4 / 8.0
+            Q[v, p] += qw * h4 / 8.0
+            Q[p, w] = Q[w, p] = qw * h3 / 6.0
+            Q[v, v] += qw * h3 / 3.0
+            Q[v, w] = Q[w, v] = qw * h2 / 2.0
+            Q[w, w] = qw * h
+    return Q
+
+
+# --- measurement models ------------------------------------------------------------------------------
+
+
+def position_measurement(x: FloatArray) -> FloatArray:
+    """Return h(x) of the camera fix: the world position of the centre of mass, m (ENU), shape (3,)."""
+    out: FloatArray = x[POS].copy()
+    return out
+
+
+def position_jacobian(n: int) -> FloatArray:
+    """Return H of the camera fix, shape (3, n): the position rows are an identity."""
+    H = np.zeros((N_POSITION_MEASUREMENT, n))
+    H[:, POS] = np.eye(3)
+    return H
+
+
+def body_rate_matrix(roll: float, pitch: float) -> tuple[tuple[float, float, float], ...]:
+    """Return M with body_rates = M @ euler_rates, Z-Y-X angles (inverse of frames.euler_rate_matrix)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    return ((1.0, 0.0, -sp), (0.0, cr, sr * cp), (0.0, -sr, cr * cp))
+
+
+def attitude_measurement(x: FloatArray) -> FloatArray:
+    """Return h(x) of the autopilot's telemetry: [roll, pitch, yaw (rad), body rates p, q, r (rad/s)].
+
+    Body rates are not Euler rates: ``omega = M(euler) euler'`` (see frames.body_rates_from_euler_rates).
+    """
+    r, p, y, rd, pd, yd = x[6:12].tolist()
+    M = body_rate_matrix(r, p)
+    return np.array(
+        [
+            r,
+            p,
+            y,
+            M[0][0] * rd + M[0][2] * yd,
+            M[1][1] * pd + M[1][2] * yd,
+            M[2][1] * pd + M[2][2] * yd,
+        ]
+    )
+
+
+def attitude_jacobian(x: FloatArray) -> FloatArray:
+    """Return H = d(attitude_measurement)/dx, shape (6, n), analytic."""
+    n = x.shape[0]
+    r, p, _y, _rd, pd, yd = x[6:12].tolist()
+    cr, sr = math.cos(r), math.sin(r)
+    cp, sp = math.cos(p), math.sin(p)
+    H = np.zeros((N_ATTITUDE_MEASUREMENT, n))
+    H[Z_EULER, EUL] = np.eye(3)
+    M = body_rate_matrix(r, p)
+    H[Z_BODY_RATES, EUL_RATE] = M
+    # d(M euler')/d(roll, pitch); yaw does not enter.
+    H[3, EUL.start + PITCH] = -cp * yd
+    H[4, EUL.start + ROLL] = -sr * pd + cr * cp * yd
+    H[4, EUL.start + PITCH] = -sr * sp * yd
+    H[5, EUL.start + ROLL] = -cr * pd - sr * cp * yd
+    H[5, EUL.start + PITCH] = -cr * sp * yd
+    return H
+
+
+def attitude_residual(z: FloatArray, hx: FloatArray) -> FloatArray:
+    """Return z - h(x) with the three angle residuals wrapped into [-pi, pi) (yaw crosses +-pi)."""
+    y: FloatArray = z - hx
+    y[Z_EULER] = (y[Z_EULER] + math.pi) % _TWO_PI - math.pi
+    return y
