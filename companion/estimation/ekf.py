@@ -288,6 +288,11 @@ class ExtendedKalmanFilter:
         """Return a copy of the estimate's covariance, shape (n, n)."""
         return self._P.copy()
 
+    def position_sigma_m(self) -> float:
+        """Return sqrt of the largest position variance of the estimate, m (cheap: no copy of P)."""
+        P = self._P
+        return math.sqrt(max(P[0, 0], P[1, 1], P[2, 2], 0.0))
+
     def state(self) -> VehicleState:
         """Return the estimate as the controller's VehicleState, disturbance filled from the DIST states."""
         w = self._x[DIST] if self.n == N_STATE_DISTURBANCE else None
@@ -335,7 +340,7 @@ class ExtendedKalmanFilter:
         rewinds the filter and re-propagates with it.
         """
         uu = np.asarray(u, dtype=np.float64)
-        if uu.shape != (N_INPUT,) or not (math.isfinite(t_s) and np.all(np.isfinite(uu))):
+        if uu.shape != (N_INPUT,) or not math.isfinite(t_s + float(uu.sum())):
             self.non_finite_inputs += 1
             return False
         t_act = t_s + self._delay_s
@@ -410,13 +415,8 @@ class ExtendedKalmanFilter:
         z = np.asarray(z_in, dtype=np.float64).copy()
         R = np.asarray(R_in, dtype=np.float64).copy()
         stats = self._stats[sensor]
-        if (
-            z.shape != (m,)
-            or R.shape != (m, m)
-            or not math.isfinite(t_s)
-            or not np.all(np.isfinite(z))
-            or not np.all(np.isfinite(R))
-        ):
+        # One finiteness test for all of it: a NaN or inf anywhere makes the sum non-finite.
+        if z.shape != (m,) or R.shape != (m, m) or not math.isfinite(t_s + float(z.sum()) + float(R.sum())):
             self.non_finite_measurements += 1
             self.last_nis = math.nan
             return Outcome.REJECTED_NON_FINITE
@@ -497,14 +497,17 @@ class ExtendedKalmanFilter:
         """Drop nodes and inputs older than the history window (keeping the one that starts it)."""
         nodes = self._nodes
         horizon = self._t - self.settings.history_s
-        k = 0
+        if len(nodes) < 2 or nodes[1].t_s > horizon:
+            return
+        k = 1
         while k + 1 < len(nodes) and nodes[k + 1].t_s <= horizon:
             k += 1
-        if k:
-            del nodes[:k]
-        t0 = nodes[0].t_s
+        del nodes[:k]
         times = self._u_times
-        i = bisect.bisect_right(times, t0 + TIME_EPS_S) - 1  # the input acting at the oldest node
-        if i > 0:
-            del times[:i]
-            del self._u_values[:i]
+        if len(times) > 32:  # amortised: trim the input log now and then
+            i = (
+                bisect.bisect_right(times, nodes[0].t_s + TIME_EPS_S) - 1
+            )  # the input acting at the oldest node
+            if i > 0:
+                del times[:i]
+                del self._u_values[:i]

@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from companion.control.full_order import attitude_transition
 from companion.dynamics import PlantParams, plant_derivative
-from companion.state import EUL, EUL_RATE, N_STATE, PITCH, POS, ROLL, U_THRUST, VEL, YAW
+from companion.state import EUL, EUL_RATE, N_STATE, POS, U_THRUST, VEL, YAW
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -144,6 +144,11 @@ def step_coefficients(model: PlantParams, h_s: float, n: int) -> StepCoefficient
 
 
 _ATTITUDE_COLUMNS = slice(EUL.start, EUL_RATE.stop)
+#: Flat indices of F's position and velocity rows against the attitude columns, per state size.
+_VA_INDEX = {
+    n: np.array([r * n + c for r in range(POS.start, VEL.stop) for c in range(EUL.start, EUL_RATE.stop)])
+    for n in (N_STATE, N_STATE_DISTURBANCE)
+}
 
 
 def transition(
@@ -204,16 +209,13 @@ def transition(
     (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = J1
     ga, gb, gc = g * a11r, g * a11p, g * a11y
     gd, ge, gf = g * a12r, g * a12p, g * a12y
-    B = np.array(
-        [
-            [g * j00 + ga * k00, g * j01 + gb * k01, g * j02 + gc * k02, gd * k00, ge * k01, gf * k02],
-            [g * j10 + ga * k10, g * j11 + gb * k11, g * j12 + gc * k12, gd * k10, ge * k11, gf * k12],
-            [g * j20 + ga * k20, g * j21 + gb * k21, g * j22 + gc * k22, gd * k20, ge * k21, gf * k22],
-        ]
-    )
+    dv = [
+        g * j00 + ga * k00, g * j01 + gb * k01, g * j02 + gc * k02, gd * k00, ge * k01, gf * k02,
+        g * j10 + ga * k10, g * j11 + gb * k11, g * j12 + gc * k12, gd * k10, ge * k11, gf * k12,
+        g * j20 + ga * k20, g * j21 + gb * k21, g * j22 + gc * k22, gd * k20, ge * k21, gf * k22,
+    ]  # fmt: skip
     F = coefficients.F_template.copy()
-    F[VEL, _ATTITUDE_COLUMNS] = B
-    F[POS, _ATTITUDE_COLUMNS] = hh * B
+    F.flat[_VA_INDEX[n]] = [hh * v for v in dv] + dv  # rows POS then VEL, columns EUL..EUL_RATE
     return np.array(out), F
 
 
@@ -304,20 +306,28 @@ def attitude_measurement(x: FloatArray) -> FloatArray:
 def attitude_jacobian(x: FloatArray) -> FloatArray:
     """Return H = d(attitude_measurement)/dx, shape (6, n), analytic."""
     n = x.shape[0]
-    r, p, _y, _rd, pd, yd = x[6:12].tolist()
+    r, p, _y, rd, pd, yd = x[6:12].tolist()
     cr, sr = math.cos(r), math.sin(r)
     cp, sp = math.cos(p), math.sin(p)
+    H = _ATTITUDE_H_TEMPLATE[n].copy()
+    # Body-rate rows: d(M(euler) euler')/d(euler) (yaw does not enter) and M itself for the rates.
+    del rd
+    H[Z_BODY_RATES, _ATTITUDE_COLUMNS] = (
+        (0.0, -cp * yd, 0.0, 1.0, 0.0, -sp),
+        (-sr * pd + cr * cp * yd, -sr * sp * yd, 0.0, 0.0, cr, sr * cp),
+        (-cr * pd - sr * cp * yd, -cr * sp * yd, 0.0, 0.0, -sr, cr * cp),
+    )
+    return H
+
+
+def _attitude_h_template(n: int) -> FloatArray:
     H = np.zeros((N_ATTITUDE_MEASUREMENT, n))
     H[Z_EULER, EUL] = np.eye(3)
-    M = body_rate_matrix(r, p)
-    H[Z_BODY_RATES, EUL_RATE] = M
-    # d(M euler')/d(roll, pitch); yaw does not enter.
-    H[3, EUL.start + PITCH] = -cp * yd
-    H[4, EUL.start + ROLL] = -sr * pd + cr * cp * yd
-    H[4, EUL.start + PITCH] = -sr * sp * yd
-    H[5, EUL.start + ROLL] = -cr * pd - sr * cp * yd
-    H[5, EUL.start + PITCH] = -cr * sp * yd
+    H.setflags(write=False)
     return H
+
+
+_ATTITUDE_H_TEMPLATE = {n: _attitude_h_template(n) for n in (N_STATE, N_STATE_DISTURBANCE)}
 
 
 def attitude_residual(z: FloatArray, hx: FloatArray) -> FloatArray:

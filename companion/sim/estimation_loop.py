@@ -43,8 +43,9 @@ class EstimationRecord:
     #: NIS of each position fix / attitude sample as it arrived (rejected ones included).
     position_nis: FloatArray
     attitude_nis: FloatArray
-    #: Position estimate error |p_est - p_true| per tick, m.
+    #: Position estimate error |p_est - p_true| per tick, m, and the filter's claim (largest axis sigma).
     position_error_m: FloatArray
+    position_sigma_m: FloatArray
     health: EstimatorHealth
     camera_dropped: int
     camera_outliers: int
@@ -78,6 +79,7 @@ class SimulatedEstimation:
         self._t = np.zeros(n_ticks)
         self._nees = np.full(n_ticks, math.nan)
         self._pos_err = np.full(n_ticks, math.nan)
+        self._pos_sigma = np.full(n_ticks, math.nan)
         self._position_nis: list[float] = []
         self._attitude_nis: list[float] = []
 
@@ -102,7 +104,8 @@ class SimulatedEstimation:
         if k < len(self._t):
             x = ekf.x
             self._t[k] = t_s
-            self._pos_err[k] = float(np.linalg.norm(x[:3] - x_true[:3]))
+            self._pos_err[k] = math.dist(x[:3].tolist(), x_true[:3].tolist())
+            self._pos_sigma[k] = ekf.position_sigma_m()
             if self.record_nees:
                 e = x.copy()
                 e[:N_STATE] -= x_true
@@ -127,6 +130,7 @@ class SimulatedEstimation:
             position_nis=np.asarray(self._position_nis),
             attitude_nis=np.asarray(self._attitude_nis),
             position_error_m=self._pos_err[:k].copy(),
+            position_sigma_m=self._pos_sigma[:k].copy(),
             health=self.ekf.health(),
             camera_dropped=self.sensors.camera.dropped,
             camera_outliers=self.sensors.camera.outliers,

@@ -15,10 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from companion.frames import body_rates_from_euler_rates, wrap_angle
+from companion.estimation.models import Z_BODY_RATES, Z_EULER, attitude_measurement
+from companion.frames import wrap_angle
 from companion.messages import AttitudeSample, PositionFix
 from companion.sim.scenarios import AttitudeSensorSpec, CameraSensorSpec
-from companion.state import EUL, EUL_RATE, POS
+from companion.state import POS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -96,20 +97,16 @@ class AttitudeSensor:
         self.rng = rng
         self.period_s = 1.0 / spec.rate_hz
         self._next_s = 0.0
-        self.sigma_rad = math.radians(spec.sigma_deg)
+        self._sigmas = np.array([math.radians(spec.sigma_deg)] * 3 + [spec.rate_sigma_rad_s] * 3)
 
     def sample(self, t_s: float, x_true: FloatArray) -> list[tuple[float, AttitudeSample]]:
         """Return the (arrival time, sample) pairs taken at t_s (none unless one is due); no latency."""
         if t_s + _EPS_S < self._next_s:
             return []
         self._next_s += self.period_s
-        euler = x_true[EUL]
-        rates = body_rates_from_euler_rates(euler, x_true[EUL_RATE])
-        sample = AttitudeSample(
-            t_s=t_s,
-            euler_rad=wrap_angle(euler + self.sigma_rad * self.rng.standard_normal(3)),
-            body_rates_rad_s=rates + self.spec.rate_sigma_rad_s * self.rng.standard_normal(3),
-        )
+        z = attitude_measurement(x_true)  # [euler, body rates = frames.body_rates_from_euler_rates]
+        z += self._sigmas * self.rng.standard_normal(6)
+        sample = AttitudeSample(t_s=t_s, euler_rad=wrap_angle(z[Z_EULER]), body_rates_rad_s=z[Z_BODY_RATES])
         return [(t_s, sample)]
 
 
