@@ -1,4 +1,4 @@
-"""Helpers that fly a scenario in the lockstep simulator with exact state (no noise, no estimator) for control tests."""
+"""Helpers that fly a scenario in the lockstep simulator with the exact state (no noise, no EKF)."""
 
 from __future__ import annotations
 

@@ -111,7 +111,7 @@ def process_jacobian(x: FloatArray, u: FloatArray, model: PlantParams) -> FloatA
 
 @dataclass(frozen=True)
 class StepCoefficients:
-    """Everything of one step length h that does not depend on the state (eq. 2's exact ZOH, F's constants)."""
+    """What one step of length h has independent of the state: eq. 2's exact ZOH, F's constant entries."""
 
     h_s: float
     #: Per axis (roll, pitch, yaw): (phi11, phi12, phi21, phi22, gamma1, gamma2) of eq. 2 over h.

@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from companion.config import Config, command_limits, hover_thrust_estimator, load_config, thrust_map
 from companion.control import ControlLaw, FullOrderLaw, PaperLaw
-from companion.dynamics import CommandDelay, hover_state, plant_derivative, rk4_step
+from companion.dynamics import CommandDelay, WindField, hover_state, plant_derivative, rk4_step
 from companion.metrics import (
     PHASE_CODES,
     FlightMetrics,
@@ -35,6 +35,16 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A run is declared diverged when the true position is this far from the reference, m.
 DIVERGENCE_M = 10.0
+
+
+def _with_offset(wind: WindField, offset_m_s2: FloatArray) -> WindField:
+    """Return the wind plus a constant offset (the random-walk part of the truth's process noise)."""
+
+    def shifted(t_s: float) -> FloatArray:
+        out: FloatArray = wind(t_s) + offset_m_s2
+        return out
+
+    return shifted
 
 
 def build_law(config: Config) -> ControlLaw:
@@ -184,15 +194,10 @@ def run_lockstep(
                 estimation.sense(ts, x)
             u = delay.applied(ts)
 
-            if noisy_truth_dynamics:
+            wind_now = _with_offset(wind, w_walk) if noisy_truth_dynamics else wind
 
-                def f(tt: float, xx: FloatArray, u: FloatArray = u, w0: FloatArray = w_walk) -> FloatArray:
-                    return plant_derivative(tt, xx, u, plant, lambda t_: wind(t_) + w0)
-
-            else:
-
-                def f(tt: float, xx: FloatArray, u: FloatArray = u) -> FloatArray:
-                    return plant_derivative(tt, xx, u, plant, wind)
+            def f(tt: float, xx: FloatArray, u: FloatArray = u, wf: WindField = wind_now) -> FloatArray:
+                return plant_derivative(tt, xx, u, plant, wf)
 
             x = rk4_step(f, ts, x, h)
             if noisy_truth_dynamics:
@@ -249,11 +254,11 @@ def run_lockstep(
     est_record = estimation.record() if estimation is not None else None
     if est_record is not None:
         settled = est_record.t_s >= scenario.settle_s
-        err = est_record.position_error_m[settled]
+        est_err = est_record.position_error_m[settled]
         health = est_record.health
         extra.update(
             {
-                "estimate_position_rms_m": float(np.sqrt(np.mean(err**2))) if len(err) else math.nan,
+                "estimate_position_rms_m": float(np.sqrt(np.mean(est_err**2))) if len(est_err) else math.nan,
                 "position_nis_mean": float(np.nanmean(est_record.position_nis))
                 if len(est_record.position_nis)
                 else math.nan,

@@ -123,7 +123,10 @@ class SensorSuite:
 
     def sample(self, t_s: float, x_true: FloatArray) -> None:
         """Let every sensor that is due sample the true state at t_s."""
-        for arrival, message in (*self.camera.sample(t_s, x_true), *self.attitude.sample(t_s, x_true)):
+        due: list[tuple[float, PositionFix | AttitudeSample]] = []
+        due += self.camera.sample(t_s, x_true)
+        due += self.attitude.sample(t_s, x_true)
+        for arrival, message in due:
             self._seq += 1
             heapq.heappush(self._in_flight, _Pending(arrival, self._seq, message))
 
