@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -244,7 +245,7 @@ def test_that_a_fix_50_ms_late_gives_the_same_state_as_on_time_to_1e_9() -> None
 def test_that_out_of_order_fixes_give_the_same_state_as_in_order() -> None:
     jitter = record_sequence(3.0, seed=4, camera=CameraSensorSpec(latency_s=0.06, latency_jitter_s=0.03))
     fix_times = [m.t_s for tk in jitter for m in tk.arrived if isinstance(m, PositionFix)]
-    swapped = sum(1 for a, b in zip(fix_times, fix_times[1:], strict=False) if b < a)
+    swapped = sum(1 for a, b in itertools.pairwise(fix_times) if b < a)
     f_jit, f_now = _new_filter(jitter), _new_filter(jitter)
     xs_jit = _fly(f_jit, jitter)
     xs_now = _fly(f_now, _on_time(jitter))
