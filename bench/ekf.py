@@ -44,18 +44,21 @@ def _fly(latency_s: float) -> tuple[ExtendedKalmanFilter, dict[str, list[int]]]:
     for tick in ticks:
         t_tick = clock()
         for m in sorted(tick.arrived, key=lambda m: m.t_s):
+            if m.t_s > f.t_s + 1e-9:  # time the predict to the measurement apart from the update
+                t0 = clock()
+                f.predict(m.t_s)
+                calls["predict"].append(clock() - t0)
             t0 = clock()
             if isinstance(m, AttitudeSample):
-                f.predict(m.t_s)  # timed apart from the update (a no-op here: samples come at ticks)
-                t0 = clock()
                 f.update_attitude(m.t_s, m.euler_rad, m.body_rates_rad_s, R)
                 calls["attitude"].append(clock() - t0)
             else:
                 f.update_position(m.t_s, m.position_m, m.covariance_m2)
                 calls["position"].append(clock() - t0)
-        t0 = clock()
-        f.predict(tick.t_s)
-        calls["predict"].append(clock() - t0)
+        if tick.t_s > f.t_s + 1e-9:
+            t0 = clock()
+            f.predict(tick.t_s)
+            calls["predict"].append(clock() - t0)
         f.set_input(tick.t_s, tick.u)
         calls["tick"].append(clock() - t_tick)
     return f, calls
@@ -72,9 +75,9 @@ def run() -> dict[str, float]:
     base, late = _fly(0.05)
     out["predict_10ms_us"] = _median_us(on_time["predict"])
     out["attitude_update_us"] = _median_us(on_time["attitude"])
-    out["position_update_on_time_us"] = _median_us(on_time["position"])
+    out["position_update_us"] = _median_us(on_time["position"])
     out["predict_plus_attitude_update_us"] = out["predict_10ms_us"] + out["attitude_update_us"]
-    out["tick_all_on_time_us"] = _median_us(on_time["tick"])
+    out["predict_plus_position_update_us"] = out["predict_10ms_us"] + out["position_update_us"]
     out["late_fix_50ms_replay_us"] = _median_us(late["position"])
     out["tick_with_50ms_late_fixes_mean_us"] = statistics.fmean(late["tick"]) / 1000.0
     ticks = record_sequence(0.1, seed=0)

@@ -44,8 +44,7 @@ from companion.estimation.models import (
     YAW_STATE,
     ProcessNoise,
     StepCoefficients,
-    attitude_jacobian,
-    attitude_measurement,
+    attitude_model,
     attitude_residual,
     position_jacobian,
     process_noise_covariance,
@@ -165,7 +164,7 @@ class Sensor(enum.Enum):
     ATTITUDE = "attitude"
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _Measurement:
     sensor: Sensor
     t_s: float
@@ -173,7 +172,7 @@ class _Measurement:
     R: FloatArray
 
 
-@dataclass
+@dataclass(slots=True)
 class _Node:
     """The filter after a predict to ``t_s`` and, if ``measurement`` is set, its update."""
 
@@ -184,7 +183,7 @@ class _Node:
     accepted: bool = False
 
 
-@dataclass
+@dataclass(slots=True)
 class _SensorStats:
     accepted: int = 0
     rejected: int = 0
@@ -404,16 +403,21 @@ class ExtendedKalmanFilter:
         self, t_meas_s: float, euler_rad: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, R: npt.ArrayLike
     ) -> Outcome:
         """Fuse the autopilot's (roll, pitch, yaw) and body rates (FLU, rad/s) valid at t_meas_s; R is 6x6."""
-        z = np.concatenate(
-            [np.asarray(euler_rad, dtype=np.float64), np.asarray(body_rates_rad_s, dtype=np.float64)]
-        )
-        return self._measure(Sensor.ATTITUDE, t_meas_s, z, R, 6)
+        z = np.concatenate((euler_rad, body_rates_rad_s), dtype=np.float64)  # a fresh array: no copy needed
+        return self._measure(Sensor.ATTITUDE, t_meas_s, z, R, 6, fresh=True)
 
     def _measure(
-        self, sensor: Sensor, t_s: float, z_in: npt.ArrayLike, R_in: npt.ArrayLike, m: int
+        self,
+        sensor: Sensor,
+        t_s: float,
+        z_in: npt.ArrayLike,
+        R_in: npt.ArrayLike,
+        m: int,
+        fresh: bool = False,
     ) -> Outcome:
-        z = np.asarray(z_in, dtype=np.float64).copy()
-        R = np.asarray(R_in, dtype=np.float64).copy()
+        # Copies: the history keeps z and R, and the caller may reuse its arrays.
+        z = np.asarray(z_in, dtype=np.float64) if fresh else np.array(z_in, dtype=np.float64)
+        R = np.array(R_in, dtype=np.float64)
         stats = self._stats[sensor]
         # One finiteness test for all of it: a NaN or inf anywhere makes the sum non-finite.
         if z.shape != (m,) or R.shape != (m, m) or not math.isfinite(t_s + float(z.sum()) + float(R.sum())):
@@ -428,7 +432,8 @@ class ExtendedKalmanFilter:
                 return Outcome.REJECTED_TOO_OLD
             accepted, nis = self._replay_from(t_s, meas)
         else:
-            self.predict(t_s)
+            if t_s > self._t + TIME_EPS_S:
+                self.predict(t_s)
             accepted, nis = self._apply(meas)
             self._nodes.append(_Node(self._t, self._x, self._P, meas, accepted))
             self._prune()
@@ -450,8 +455,8 @@ class ExtendedKalmanFilter:
             H = self._H_position
             y = meas.z - x[POS]
         else:
-            H = attitude_jacobian(x)
-            y = attitude_residual(meas.z, attitude_measurement(x))
+            hx, H = attitude_model(x)
+            y = attitude_residual(meas.z, hx)
         K, nis = gain_and_nis(P, H, meas.R, y)
         if not (nis <= self._gates[meas.sensor]):  # also refuses a NaN NIS (singular S)
             return False, nis

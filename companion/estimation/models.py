@@ -290,34 +290,31 @@ def attitude_measurement(x: FloatArray) -> FloatArray:
     Body rates are not Euler rates: ``omega = M(euler) euler'`` (see frames.body_rates_from_euler_rates).
     """
     r, p, y, rd, pd, yd = x[6:12].tolist()
-    M = body_rate_matrix(r, p)
-    return np.array(
-        [
-            r,
-            p,
-            y,
-            M[0][0] * rd + M[0][2] * yd,
-            M[1][1] * pd + M[1][2] * yd,
-            M[2][1] * pd + M[2][2] * yd,
-        ]
-    )
+    cr, sr = math.cos(r), math.sin(r)
+    cp, sp = math.cos(p), math.sin(p)
+    return np.array([r, p, y, rd - sp * yd, cr * pd + sr * cp * yd, -sr * pd + cr * cp * yd])
 
 
 def attitude_jacobian(x: FloatArray) -> FloatArray:
     """Return H = d(attitude_measurement)/dx, shape (6, n), analytic."""
+    return attitude_model(x)[1]
+
+
+def attitude_model(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Return (h(x), H) of the attitude measurement together: they share the trigonometry."""
     n = x.shape[0]
-    r, p, _y, rd, pd, yd = x[6:12].tolist()
+    r, p, y, rd, pd, yd = x[6:12].tolist()
     cr, sr = math.cos(r), math.sin(r)
     cp, sp = math.cos(p), math.sin(p)
+    hx = np.array([r, p, y, rd - sp * yd, cr * pd + sr * cp * yd, -sr * pd + cr * cp * yd])
     H = _ATTITUDE_H_TEMPLATE[n].copy()
-    # Body-rate rows: d(M(euler) euler')/d(euler) (yaw does not enter) and M itself for the rates.
-    del rd
+    # Body-rate rows: d(M(euler) euler')/d(euler) (yaw does not enter), and M itself for the rates.
     H[Z_BODY_RATES, _ATTITUDE_COLUMNS] = (
         (0.0, -cp * yd, 0.0, 1.0, 0.0, -sp),
         (-sr * pd + cr * cp * yd, -sr * sp * yd, 0.0, 0.0, cr, sr * cp),
         (-cr * pd - sr * cp * yd, -cr * sp * yd, 0.0, 0.0, -sr, cr * cp),
     )
-    return H
+    return hx, H
 
 
 def _attitude_h_template(n: int) -> FloatArray:
@@ -332,6 +329,5 @@ _ATTITUDE_H_TEMPLATE = {n: _attitude_h_template(n) for n in (N_STATE, N_STATE_DI
 
 def attitude_residual(z: FloatArray, hx: FloatArray) -> FloatArray:
     """Return z - h(x) with the three angle residuals wrapped into [-pi, pi) (yaw crosses +-pi)."""
-    y: FloatArray = z - hx
-    y[Z_EULER] = (y[Z_EULER] + math.pi) % _TWO_PI - math.pi
-    return y
+    d = (z - hx).tolist()
+    return np.array([wrap(d[0]), wrap(d[1]), wrap(d[2]), d[3], d[4], d[5]])

@@ -41,7 +41,7 @@ class CameraSensor:
         self.spec = spec
         self.rng = rng
         self.period_s = 1.0 / spec.rate_hz
-        self._next_s = 0.0
+        self.next_s = 0.0
         self._seq = 0
         self._dropout_until_s = -math.inf
         self._outliers_due = sorted(spec.outliers_at_s)
@@ -64,9 +64,9 @@ class CameraSensor:
 
     def sample(self, t_s: float, x_true: FloatArray) -> list[tuple[float, PositionFix]]:
         """Return the (arrival time, fix) pairs captured at t_s (none unless a frame is due and seen)."""
-        if t_s + _EPS_S < self._next_s:
+        if t_s + _EPS_S < self.next_s:
             return []
-        self._next_s += self.period_s
+        self.next_s += self.period_s
         self._seq += 1
         if self._in_dropout(t_s):
             self.dropped += 1
@@ -96,14 +96,14 @@ class AttitudeSensor:
         self.spec = spec
         self.rng = rng
         self.period_s = 1.0 / spec.rate_hz
-        self._next_s = 0.0
+        self.next_s = 0.0
         self._sigmas = np.array([math.radians(spec.sigma_deg)] * 3 + [spec.rate_sigma_rad_s] * 3)
 
     def sample(self, t_s: float, x_true: FloatArray) -> list[tuple[float, AttitudeSample]]:
         """Return the (arrival time, sample) pairs taken at t_s (none unless one is due); no latency."""
-        if t_s + _EPS_S < self._next_s:
+        if t_s + _EPS_S < self.next_s:
             return []
-        self._next_s += self.period_s
+        self.next_s += self.period_s
         z = attitude_measurement(x_true)  # [euler, body rates = frames.body_rates_from_euler_rates]
         z += self._sigmas * self.rng.standard_normal(6)
         sample = AttitudeSample(t_s=t_s, euler_rad=wrap_angle(z[Z_EULER]), body_rates_rad_s=z[Z_BODY_RATES])
@@ -124,8 +124,10 @@ class SensorSuite:
     def sample(self, t_s: float, x_true: FloatArray) -> None:
         """Let every sensor that is due sample the true state at t_s."""
         due: list[tuple[float, PositionFix | AttitudeSample]] = []
-        due += self.camera.sample(t_s, x_true)
-        due += self.attitude.sample(t_s, x_true)
+        if t_s + _EPS_S >= self.camera.next_s:
+            due += self.camera.sample(t_s, x_true)
+        if t_s + _EPS_S >= self.attitude.next_s:
+            due += self.attitude.sample(t_s, x_true)
         for arrival, message in due:
             self._seq += 1
             heapq.heappush(self._in_flight, _Pending(arrival, self._seq, message))
