@@ -13,6 +13,24 @@ vehicle:                      # the model of eq. 1-2 that the controller and the
     damping: [0.35, 0.35, 0.35]           # d (paper: 0.35; PX4 SIH: 0.6)
     delay_s: 0.0                          # pure delay before the loop reacts, s (PX4 SIH: ~0.05)
 
+estimator:                    # the EKF of eq. 10 (companion.estimation): camera fixes + autopilot attitude
+  disturbance_states: true    # 3 extra states: external acceleration (wind, model error), ENU m/s^2, cancelled by the laws
+  process_noise:              # continuous white noise (square roots of the spectral densities)
+    acceleration_m_s2_per_rt_hz: 0.1           # on each velocity axis, m/s^2/sqrt(Hz)
+    euler_acceleration_rad_s2_per_rt_hz: 0.5   # on each attitude-rate state (autopilot vs eq. 2), rad/s^2/sqrt(Hz)
+    disturbance_m_s2_per_rt_s: 0.05            # random walk of each disturbance state, m/s^2/sqrt(s)
+  initial_sigma:              # standard deviations of the initial estimate, per axis
+    position_m: 0.02
+    velocity_m_s: 0.05
+    attitude_deg: 1.0
+    attitude_rate_rad_s: 0.05
+    disturbance_m_s2: 0.5
+  attitude_sigma_deg: 0.5     # autopilot attitude noise the filter assumes, deg (ATTITUDE carries no covariance)
+  body_rate_sigma_rad_s: 0.01 # autopilot body-rate noise the filter assumes, rad/s
+  gate_sigma: 3.5             # Mahalanobis gate, paper's sigma units: chi-square quantile of the same tail (17.8 for 3-D)
+  history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
+  max_predict_step_s: 0.02    # longest single prediction step, s
+
 control:
   law: full_order             # full_order (4th-order deviation equation through eq. 2) | paper (eq. 3-9)
   rate_hz: 100.0              # controller and setpoint rate, Hz (10-500)
@@ -55,22 +73,6 @@ executive:                    # the mission state machine (companion/executive.p
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
   land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s
 
-daemon:
-  control_socket: /run/companion/control.sock   # Unix socket of the operator CLI
-  socket_mode: "0660"         # its permission bits (octal string)
-  socket_group: null          # group allowed besides the service user and root, e.g. companion
-  max_request_bytes: 1048576  # larger control requests are refused, bytes
-  state_dir: /var/lib/companion   # uploaded mission, last flight state
-  log_dir: /var/log/companion     # flight logs go to LOG_DIR/flights/<time>-<mission>/
-  log_flush_interval_s: 1.0   # flight log reaches the OS at least this often, s (<= 1)
-  log_fsync: false            # also fsync each flush (protects against power loss; costs SD-card writes)
-  shutdown_timeout_s: 30.0    # SIGTERM while airborne: wait this long for the landing, s
-  timer_spin_ms: 1.5          # 100 Hz ticker wakes this early and yields to the deadline, ms
-
-logging:
-  level: info                 # debug | info | warning | error
-  format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json
-
 link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists only on this wire)
   backend: pymavlink          # pymavlink (sans-IO codec, default) | mavsdk (optional extra: pip install 'companion[mavsdk]')
   connection: udpin:0.0.0.0:14540   # udpin:HOST:PORT (answer the first peer) | udpout:HOST:PORT | /dev/serial0:921600
@@ -101,3 +103,19 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
       latitude_deg: 47.397742
       longitude_deg: 8.545594
       altitude_m: 489.4
+
+daemon:
+  control_socket: /run/companion/control.sock   # Unix socket of the operator CLI
+  socket_mode: "0660"         # its permission bits (octal string)
+  socket_group: null          # group allowed besides the service user and root, e.g. companion
+  max_request_bytes: 1048576  # larger control requests are refused, bytes
+  state_dir: /var/lib/companion   # uploaded mission, last flight state
+  log_dir: /var/log/companion     # flight logs go to LOG_DIR/flights/<time>-<mission>/
+  log_flush_interval_s: 1.0   # flight log reaches the OS at least this often, s (<= 1)
+  log_fsync: false            # also fsync each flush (protects against power loss; costs SD-card writes)
+  shutdown_timeout_s: 30.0    # SIGTERM while airborne: wait this long for the landing, s
+  timer_spin_ms: 1.5          # 100 Hz ticker wakes this early and yields to the deadline, ms
+
+logging:
+  level: info                 # debug | info | warning | error
+  format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json
