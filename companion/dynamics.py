@@ -13,6 +13,8 @@ caller with :class:`CommandDelay`).
 
 from __future__ import annotations
 
+import cmath
+import functools
 import math
 from collections import deque
 from collections.abc import Callable
@@ -163,6 +165,84 @@ def plant_derivative_ned(
     out[5] = -(cp * cr) * f + params.gravity_m_s2 - kd * x_ned[5] + w[2]
     out[6:9] = x_ned[9:12]
     _attitude_second_derivative(x_ned, u_ned, params.attitude, out)
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def attitude_transition(T_s: float, d: float, h_s: float) -> tuple[float, float, float, float, float, float]:
+    """Return the exact zero-order-hold step of eq. 2 over h_s: (phi11, phi12, phi21, phi22, gamma1, gamma2).
+
+    ``[eta, eta'](t + h) = Phi [eta, eta'](t) + Gamma eta_ref`` for
+    ``T^2 eta'' + 2 d T eta' + eta = eta_ref``.
+    """
+    sigma = -d / T_s
+    omega = cmath.sqrt(complex((1.0 - d * d) / (T_s * T_s)))  # imaginary part of the poles; real if d > 1
+    e_sh = math.exp(sigma * h_s)
+    if abs(omega) < 1e-9:  # critically damped: the limit sin(w h)/w -> h
+        c, s_over_w = 1.0, h_s
+    else:
+        c = cmath.cos(omega * h_s).real
+        s_over_w = (cmath.sin(omega * h_s) / omega).real
+    a21, a22 = -1.0 / (T_s * T_s), -2.0 * d / T_s
+    # expm(A h) = e^(sigma h) [cos(w h) I + sin(w h)/w (A - sigma I)], A = [[0, 1], [a21, a22]]
+    p11 = e_sh * (c - sigma * s_over_w)
+    p12 = e_sh * s_over_w
+    p21 = e_sh * s_over_w * a21
+    p22 = e_sh * (c + (a22 - sigma) * s_over_w)
+    # Gamma = (I - Phi) [1, 0]: the unit-gain steady state is eta = eta_ref, eta' = 0.
+    return p11, p12, p21, p22, 1.0 - p11, -p21
+
+
+def plant_step(
+    t_s: float, x: FloatArray, u: FloatArray, dt_s: float, params: PlantParams, wind: WindField = no_wind
+) -> FloatArray:
+    """Return X(t + dt) of eq. 1-2 (ENU) with the input held: eq. 2 stepped exactly, eq. 1 by RK4.
+
+    The attitude loop is linear, so its zero-order-hold solution is exact at any step; the translation is
+    classical RK4 in time with the attitude (hence the thrust direction) taken from that exact solution at
+    the stage times. Cheaper and more accurate than RK4 on all twelve states.
+    """
+    att = params.attitude
+    m, g = params.mass_kg, params.gravity_m_s2
+    kd = params.drag_n_per_m_s / m
+    h = dt_s
+    angles0 = (float(x[6]), float(x[7]), float(x[8]))
+    rates0 = (float(x[9]), float(x[10]), float(x[11]))
+    refs = (float(u[1]), float(u[2]), angles0[2] + _wrap(float(u[3]) - angles0[2]))  # yaw the short way
+    half = [0.0, 0.0, 0.0]
+    end = [0.0, 0.0, 0.0]
+    end_rate = [0.0, 0.0, 0.0]
+    for i in range(3):
+        a0, b0, r = angles0[i], rates0[i], refs[i]
+        p11, p12, _, _, g1, _ = attitude_transition(att.time_constant_s[i], att.damping[i], 0.5 * h)
+        half[i] = p11 * a0 + p12 * b0 + g1 * r
+        q11, q12, q21, q22, k1, k2 = attitude_transition(att.time_constant_s[i], att.damping[i], h)
+        end[i] = q11 * a0 + q12 * b0 + k1 * r
+        end_rate[i] = q21 * a0 + q22 * b0 + k2 * r
+    f = float(u[0]) / m
+
+    def thrust(rpy: tuple[float, float, float] | list[float]) -> tuple[float, float, float]:
+        cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
+        cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
+        cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+        return (sy * sr + cy * cr * sp) * f, (-cy * sr + sy * cr * sp) * f, cr * cp * f - g
+
+    a0_, am_, a1_ = thrust(angles0), thrust(half), thrust(end)
+    w0, wm, w1 = wind(t_s), wind(t_s + 0.5 * h), wind(t_s + h)
+    out = np.empty(N_STATE)
+    for i in range(3):
+        v0 = float(x[3 + i])
+        k1 = a0_[i] + w0[i] - kd * v0
+        va = v0 + 0.5 * h * k1
+        k2 = am_[i] + wm[i] - kd * va
+        vb = v0 + 0.5 * h * k2
+        k3 = am_[i] + wm[i] - kd * vb
+        vc = v0 + h * k3
+        k4 = a1_[i] + w1[i] - kd * vc
+        out[i] = float(x[i]) + h / 6.0 * (v0 + 2.0 * va + 2.0 * vb + vc)
+        out[3 + i] = v0 + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out[6], out[7], out[8] = end[0], end[1], _wrap(end[2])
+    out[9], out[10], out[11] = end_rate
     return out
 
 

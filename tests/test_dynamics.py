@@ -132,3 +132,30 @@ def test_that_linear_drag_limits_the_speed_under_a_constant_push() -> None:
     wind = ConstantWind((0.4, 0.0, 0.0))
     x_end = integrate(lambda t, xx: plant_derivative(t, xx, u, params, wind), 0.0, x, 20.0, 0.01)
     assert x_end[3] == pytest.approx(0.4, rel=1e-6)  # terminal speed w m / k_d
+
+
+@given(
+    st.tuples(angles, angles, st.floats(-3.1, 3.1)),
+    st.tuples(angles, angles, st.floats(-3.1, 3.1)),
+    st.floats(2.0, 8.0),
+    st.sampled_from([(0.17, 0.35), (0.05, 0.7), (0.085, 0.6), (0.1, 1.0), (0.1, 1.4)]),
+)
+def test_that_the_exact_attitude_step_matches_a_fine_rk4_integration(
+    e: tuple, e_ref: tuple, thrust: float, td: tuple
+) -> None:
+    from companion.dynamics import plant_step
+
+    params = PlantParams(drag_n_per_m_s=0.4, attitude=AttitudeResponse((td[0],) * 3, (td[1],) * 3))
+    x = hover_state([0.3, -0.2, 1.1])
+    x[VEL] = (0.2, -0.1, 0.05)
+    x[EUL] = e
+    x[EUL_RATE] = (0.3, -0.2, 0.1)
+    u = np.array([thrust, *e_ref])
+    wind = GustyWind((0.1, -0.2, 0.0), 0.3, seed=1)
+    got = plant_step(0.7, x, u, 0.005, params, wind)
+    fine = integrate(lambda t, xx: plant_derivative(t, xx, u, params, wind), 0.7, x, 0.005, 1e-5)
+    fine[8] = (fine[8] + math.pi) % (2 * math.pi) - math.pi
+    assert np.allclose(got[EUL], fine[EUL], atol=1e-11) and np.allclose(
+        got[EUL_RATE], fine[EUL_RATE], atol=1e-9
+    )
+    assert np.allclose(got[POS], fine[POS], atol=1e-11) and np.allclose(got[VEL], fine[VEL], atol=1e-9)

@@ -26,7 +26,6 @@ model and the commands already sent, and aiming at the reference ``delay`` ahead
 
 from __future__ import annotations
 
-import cmath
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.control.command import AttitudeThrustCommand, Limits, limit_tilt
-from companion.dynamics import AttitudeResponse, PlantParams
+from companion.dynamics import AttitudeResponse, PlantParams, attitude_transition
 from companion.planning.reference import ReferenceSample
 from companion.state import VehicleState
 
@@ -133,30 +132,6 @@ def fourth_order_snap_error(
             for a, b, c, d in zip(e, e1, e2, e3, strict=True)
         ]
     )
-
-
-def attitude_transition(T_s: float, d: float, h_s: float) -> tuple[float, float, float, float, float, float]:
-    """Return the exact zero-order-hold step of eq. 2 over h_s: (phi11, phi12, phi21, phi22, gamma1, gamma2).
-
-    ``[eta, eta'](t + h) = Phi [eta, eta'](t) + Gamma eta_ref`` for
-    ``T^2 eta'' + 2 d T eta' + eta = eta_ref``.
-    """
-    sigma = -d / T_s
-    omega = cmath.sqrt(complex((1.0 - d * d) / (T_s * T_s)))  # imaginary part of the poles; real if d > 1
-    e_sh = math.exp(sigma * h_s)
-    if abs(omega) < 1e-9:  # critically damped: the limit sin(w h)/w -> h
-        c, s_over_w = 1.0, h_s
-    else:
-        c = cmath.cos(omega * h_s).real
-        s_over_w = (cmath.sin(omega * h_s) / omega).real
-    a21, a22 = -1.0 / (T_s * T_s), -2.0 * d / T_s
-    # expm(A h) = e^(sigma h) [cos(w h) I + sin(w h)/w (A - sigma I)], A = [[0, 1], [a21, a22]]
-    p11 = e_sh * (c - sigma * s_over_w)
-    p12 = e_sh * s_over_w
-    p21 = e_sh * s_over_w * a21
-    p22 = e_sh * (c + (a22 - sigma) * s_over_w)
-    # Gamma = (I - Phi) [1, 0]: the unit-gain steady state is eta = eta_ref, eta' = 0.
-    return p11, p12, p21, p22, 1.0 - p11, -p21
 
 
 def predict_state(

@@ -8,7 +8,7 @@ wind is estimated and cancelled. Input: ``U = [u1_N, roll_ref, pitch_ref, yaw_re
 Discretisation (the filter's ``x_{k+1} = F_d(x_k, u_k)``, input held over the step):
 
 * eq. 2 is linear, so the attitude part is stepped *exactly* (zero-order hold), with the same coefficients
-  as the controller's delay predictor (:func:`companion.control.full_order.attitude_transition`);
+  as the controller's delay predictor (:func:`companion.dynamics.attitude_transition`);
 * eq. 1 by the trapezoid rule on the thrust acceleration (between the attitude at both ends of the step) and
   Crank-Nicolson on the linear drag — the controller's :func:`~companion.control.full_order.predict_state`
   exactly; at 10 ms steps its error is micrometres, far below the process noise;
@@ -23,8 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from companion.control.full_order import attitude_transition
-from companion.dynamics import PlantParams, plant_derivative
+from companion.dynamics import PlantParams, attitude_transition, plant_derivative
 from companion.state import EUL, EUL_RATE, N_STATE, POS, U_THRUST, VEL, YAW
 
 FloatArray = npt.NDArray[np.float64]

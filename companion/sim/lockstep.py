@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from companion.config import Config, command_limits, hover_thrust_estimator, load_config, thrust_map
 from companion.control import ControlLaw, FullOrderLaw, PaperLaw
-from companion.dynamics import CommandDelay, WindField, hover_state, plant_derivative, rk4_step
+from companion.dynamics import CommandDelay, WindField, hover_state, plant_derivative, plant_step
 from companion.metrics import (
     PHASE_CODES,
     FlightMetrics,
@@ -196,10 +196,7 @@ def run_lockstep(
 
             wind_now = _with_offset(wind, w_walk) if noisy_truth_dynamics else wind
 
-            def f(tt: float, xx: FloatArray, u: FloatArray = u, wf: WindField = wind_now) -> FloatArray:
-                return plant_derivative(tt, xx, u, plant, wf)
-
-            x = rk4_step(f, ts, x, h)
+            x = plant_step(ts, x, u, h, plant, wind_now)
             if noisy_truth_dynamics:
                 # White noise on the accelerations, integrated over the step: the W of eq. 10.
                 x[VEL] += truth_noise[0] * truth_rng.standard_normal(3)
