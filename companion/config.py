@@ -133,6 +133,182 @@ class ControlConfig(Section, frozen=True):
     hover_thrust_estimator: HoverThrustConfig = HoverThrustConfig()
 
 
+# --- camera and vision ----------------------------------------------------------------------------------
+
+Quaternion = tuple[float, float, float, float]
+
+
+def _check_quaternion(name: str, q: Quaternion) -> None:
+    if math.fsum(c * c for c in q) < 1e-12:
+        raise ValueError(f"{name} must be a non-zero quaternion (w, x, y, z), got {list(q)}")
+
+
+class IntrinsicsConfig(Section, frozen=True):
+    """Pinhole intrinsics used when no calibration file is given (and by the synthetic camera)."""
+
+    fx_px: Positive = 600.0
+    fy_px: Positive = 600.0
+    cx_px: float = 319.5
+    cy_px: float = 239.5
+    #: OpenCV's (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if len(self.distortion) not in (4, 5, 8):
+            raise ValueError(f"distortion must have 4, 5 or 8 coefficients, got {len(self.distortion)}")
+
+
+class SyntheticCameraConfig(Section, frozen=True):
+    """How the simulator's camera renders the markers (grey levels are 0-255)."""
+
+    noise_sigma: Annotated[float, msgspec.Meta(ge=0.0, le=50.0)] = 1.0
+    blur_sigma_px: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.0
+    background: Fraction = 0.45
+    black: Fraction = 0.06
+    white: Fraction = 0.85
+    #: Illumination change across the image width, as a fraction of the mean (0 = even lighting).
+    illumination_gradient: Annotated[float, msgspec.Meta(ge=-0.9, le=0.9)] = 0.0
+    #: Random shapes drawn behind the markers (contours the detector must reject); 0 = a plain background.
+    clutter: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
+    supersample: Annotated[int, msgspec.Meta(ge=1, le=16)] = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.black >= self.white:
+            raise ValueError(f"black must be < white, got {self.black} >= {self.white}")
+
+
+CameraSource = Literal["synthetic", "v4l2", "gstreamer", "file", "folder", "picamera2"]
+
+
+class CameraConfig(Section, frozen=True):
+    """Where frames come from and the camera's intrinsics."""
+
+    source: CameraSource = "synthetic"
+    #: v4l2: index or /dev/videoN; gstreamer: pipeline ending in appsink; file: video; folder: dir or glob.
+    device: str = "0"
+    width_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 640
+    height_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 480
+    fps: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0
+    #: None: the driver's automatic exposure; a number: manual exposure in driver units (V4L2: 100 us).
+    exposure: float | None = None
+    latency_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    #: OpenCV calibration YAML (camera_matrix, distortion_coefficients, image_width/height); None: intrinsics.
+    calibration_file: str | None = None
+    intrinsics: IntrinsicsConfig = IntrinsicsConfig()
+    synthetic: SyntheticCameraConfig = SyntheticCameraConfig()
+
+
+ArucoDictionary = Literal[
+    "DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000",
+    "DICT_5X5_50", "DICT_5X5_100", "DICT_5X5_250", "DICT_5X5_1000",
+    "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
+    "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000",
+    "DICT_ARUCO_ORIGINAL", "DICT_ARUCO_MIP_36h12",
+    "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9", "DICT_APRILTAG_36h10", "DICT_APRILTAG_36h11",
+]  # fmt: skip
+
+
+class MarkerConfig(Section, frozen=True):
+    """One square marker: its id, black-square side, and pose in the geometry's object frame."""
+
+    id: Annotated[int, msgspec.Meta(ge=0)] = 0
+    size_m: Positive = 0.1
+    #: Centre of the marker: in body FLU (external camera: the offset from the centre of mass) or world ENU.
+    position_m: Vec3 = (0.0, 0.0, 0.0)
+    #: Marker frame (x right, y up as printed, z out of the face) to body / world, wxyz.
+    quaternion_wxyz: Quaternion = (1.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _check_quaternion("quaternion_wxyz", self.quaternion_wxyz)
+
+
+def _check_marker_ids(markers: tuple[MarkerConfig, ...]) -> None:
+    if not markers:
+        raise ValueError("markers must list at least one marker")
+    ids = [m.id for m in markers]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"markers must have distinct ids, got {ids}")
+
+
+class ExternalCameraConfig(Section, frozen=True):
+    """A camera fixed in the world watching markers on the vehicle (the paper's setup)."""
+
+    #: Camera centre in the world, ENU, m.
+    camera_position_m: Vec3 = (1.0, 1.0, 4.0)
+    #: Camera optical frame (x right, y down, z forward) to world ENU, wxyz; (0, 1, 0, 0) looks straight down.
+    camera_quaternion_wxyz: Quaternion = (0.0, 1.0, 0.0, 0.0)
+    #: Markers on the vehicle, poses in body FLU relative to the centre of mass.
+    markers: tuple[MarkerConfig, ...] = (MarkerConfig(position_m=(0.0, 0.0, 0.05)),)
+
+    def __post_init__(self) -> None:
+        _check_quaternion("camera_quaternion_wxyz", self.camera_quaternion_wxyz)
+        _check_marker_ids(self.markers)
+
+
+class OnboardCameraConfig(Section, frozen=True):
+    """A camera on the vehicle looking at a marker map in the world."""
+
+    #: Camera centre in body FLU relative to the centre of mass, m.
+    camera_position_m: Vec3 = (0.0, 0.0, -0.05)
+    #: Camera optical frame to body FLU, wxyz; the default looks down with the image top towards the nose.
+    camera_quaternion_wxyz: Quaternion = (0.0, 0.7071067811865476, -0.7071067811865476, 0.0)
+    #: The marker map, poses in world ENU.
+    markers: tuple[MarkerConfig, ...] = (MarkerConfig(),)
+
+    def __post_init__(self) -> None:
+        _check_quaternion("camera_quaternion_wxyz", self.camera_quaternion_wxyz)
+        _check_marker_ids(self.markers)
+
+
+class DetectorConfig(Section, frozen=True):
+    """cv2.aruco detector thresholds (tuned for speed at 640x480, see DESIGN.md section 5)."""
+
+    adaptive_thresh_win_size_min: Annotated[int, msgspec.Meta(ge=3)] = 5
+    adaptive_thresh_win_size_max: Annotated[int, msgspec.Meta(ge=3)] = 15
+    adaptive_thresh_win_size_step: Annotated[int, msgspec.Meta(ge=1)] = 10
+    #: Smallest marker perimeter accepted, as a fraction of the larger image side.
+    min_marker_perimeter_rate: Annotated[float, msgspec.Meta(gt=0.0, lt=4.0)] = 0.08
+    #: Pixels per cell when reading the bits (cv2's default 4 misreads small, blurred markers).
+    perspective_remove_pixel_per_cell: Annotated[int, msgspec.Meta(ge=2, le=32)] = 8
+    #: A marker with a corner closer than this to the image edge is refused (it may be cut off), px.
+    border_margin_px: NonNegative = 3.0
+
+    def __post_init__(self) -> None:
+        if self.adaptive_thresh_win_size_min > self.adaptive_thresh_win_size_max:
+            raise ValueError(
+                "adaptive_thresh_win_size_min must be <= adaptive_thresh_win_size_max, got "
+                f"{self.adaptive_thresh_win_size_min} > {self.adaptive_thresh_win_size_max}"
+            )
+
+
+class PoseConfig(Section, frozen=True):
+    """Choice between the two IPPE solutions, and the measurement covariance model."""
+
+    #: A solution stays a candidate while its reprojection RMS is <= ratio x the best one + slack_px.
+    ambiguity_ratio: Annotated[float, msgspec.Meta(ge=1.0)] = 3.0
+    ambiguity_slack_px: NonNegative = 0.5
+    #: Corner noise floor, px: the covariance uses max(this, the fit's residual sigma).
+    corner_sigma_px: Positive = 0.1
+    #: Multiplies the standard deviations (calibration and model errors the fit cannot see).
+    covariance_inflation: Annotated[float, msgspec.Meta(ge=1.0)] = 1.5
+    #: Floor on each axis' standard deviation, m.
+    min_sigma_m: NonNegative = 0.001
+
+
+class VisionConfig(Section, frozen=True):
+    """Marker detection, pose and the camera geometry that turns it into a world position."""
+
+    dictionary: ArucoDictionary = "DICT_4X4_50"
+    #: edge: sub-pixel edge fit (no range bias); subpix | contour | apriltag: cv2's; none.
+    refinement: Literal["edge", "subpix", "contour", "apriltag", "none"] = "edge"
+    geometry: Literal["external", "onboard"] = "external"
+    external: ExternalCameraConfig = ExternalCameraConfig()
+    onboard: OnboardCameraConfig = OnboardCameraConfig()
+    detector: DetectorConfig = DetectorConfig()
+    pose: PoseConfig = PoseConfig()
+
+
 # --- logging -----------------------------------------------------------------------------------------
 
 
@@ -150,6 +326,8 @@ class Config(Section, frozen=True):
     vehicle: VehicleConfig = VehicleConfig()
     control: ControlConfig = ControlConfig()
     logging: LoggingConfig = LoggingConfig()
+    camera: CameraConfig = CameraConfig()
+    vision: VisionConfig = VisionConfig()
 
 
 # --- composition helpers -------------------------------------------------------------------------------

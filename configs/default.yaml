@@ -41,3 +41,57 @@ control:
 logging:
   level: info                 # debug | info | warning | error
   format: auto                # auto (console on a TTY, JSON lines otherwise) | console | json
+
+camera:                       # where frames come from (companion.vision.camera)
+  source: synthetic           # synthetic (the simulator renders the markers) | v4l2 | gstreamer | file | folder | picamera2
+  device: "0"                 # v4l2: index or /dev/videoN; gstreamer: pipeline ending in appsink; file: video path; folder: directory or glob of images
+  width_px: 640               # requested (and calibrated) image width, px; a V4L2 device that delivers another size is refused
+  height_px: 480              # image height, px
+  fps: 30.0                   # requested frame rate, Hz (the synthetic camera renders at this rate)
+  exposure: null              # null: the driver's auto exposure; a number: manual exposure in driver units (V4L2: 100 us; picamera2: us)
+  latency_s: 0.0              # subtracted from the time a frame is handed over to give its capture time t_s, s
+  calibration_file: null      # OpenCV calibration YAML (`companion calibrate` writes one); null: use `intrinsics` below
+  intrinsics:                 # pinhole intrinsics when there is no calibration file (and for the synthetic camera)
+    fx_px: 600.0              # focal length, px
+    fy_px: 600.0
+    cx_px: 319.5              # principal point, px (pixel centres at integers: 319.5 is the centre of 640)
+    cy_px: 239.5
+    distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]])
+  synthetic:                  # the simulator's camera (companion.sim.camera); levels are fractions of full scale
+    noise_sigma: 1.0          # Gaussian pixel noise, grey levels (0-255)
+    blur_sigma_px: 0.0        # Gaussian blur, px (lens + motion); 0 = none
+    background: 0.45          # background reflectance
+    black: 0.06               # reflectance of the printed black
+    white: 0.85               # reflectance of the printed white
+    illumination_gradient: 0.0  # lighting change across the image width, fraction of the mean
+    clutter: 0                # random shapes drawn behind the markers (contours the detector must reject)
+    supersample: 4            # anti-aliasing: planes are drawn this many times finer, then area-averaged
+    seed: 0                   # noise and clutter seed
+
+vision:                       # marker detection and pose (companion.vision)
+  dictionary: DICT_4X4_50     # cv2.aruco dictionary: DICT_{4X4,5X5,6X6,7X7}_{50,100,250,1000}, DICT_ARUCO_ORIGINAL, DICT_ARUCO_MIP_36h12, DICT_APRILTAG_{16h5,25h9,36h10,36h11}
+  refinement: edge            # corner refinement: edge (line fits to the marker's edges; no range bias) | subpix | contour | apriltag (cv2's) | none
+  geometry: external          # external: a fixed camera watches markers on the vehicle (the paper) | onboard: a camera on the vehicle sees a marker map
+  external:                   # camera pose in the world; markers on the body (frames: companion.vision.geometry)
+    camera_position_m: [1.0, 1.0, 4.0]           # camera centre, ENU world, m
+    camera_quaternion_wxyz: [0.0, 1.0, 0.0, 0.0]  # optical frame (x right, y down, z forward) to ENU; [0, 1, 0, 0] looks straight down, image top = north
+    markers:                  # one entry per marker: id, black-square side, pose in body FLU (position = offset from the centre of mass)
+      - {id: 0, size_m: 0.1, position_m: [0.0, 0.0, 0.05], quaternion_wxyz: [1.0, 0.0, 0.0, 0.0]}   # on top, face up, printed top towards body +y (left)
+  onboard:                    # camera pose in the body; marker map in the world
+    camera_position_m: [0.0, 0.0, -0.05]         # camera centre, FLU body relative to the centre of mass, m
+    camera_quaternion_wxyz: [0.0, 0.7071067811865476, -0.7071067811865476, 0.0]  # optical frame to FLU; this one looks down, image top = nose
+    markers:                  # the map: id, side, pose in ENU world (marker frame: x right, y up as printed, z out of the face)
+      - {id: 0, size_m: 0.1, position_m: [0.0, 0.0, 0.0], quaternion_wxyz: [1.0, 0.0, 0.0, 0.0]}    # on the floor, face up, printed top towards north
+  detector:                   # cv2.aruco.DetectorParameters (tuned for speed at 640x480)
+    adaptive_thresh_win_size_min: 5    # adaptive threshold windows, px: min, max, step (cv2 default 3, 23, 10)
+    adaptive_thresh_win_size_max: 15
+    adaptive_thresh_win_size_step: 10
+    min_marker_perimeter_rate: 0.08    # smallest marker perimeter / larger image side (0.08 at 640 px: 13 px sides)
+    perspective_remove_pixel_per_cell: 8  # px per cell when reading bits (cv2 default 4 misreads small blurred markers)
+    border_margin_px: 3.0              # markers with a corner closer than this to the image edge are refused (may be cut off), px
+  pose:                       # IPPE ambiguity and the measurement covariance
+    ambiguity_ratio: 3.0      # an IPPE solution stays a candidate while its reprojection RMS <= ratio x best + slack;
+    ambiguity_slack_px: 0.5   #   among candidates the one nearest the predicted attitude wins
+    corner_sigma_px: 0.1      # corner noise floor, px: the covariance uses max(this, the fit's residual sigma)
+    covariance_inflation: 1.5 # multiplies the standard deviations (calibration and model errors the fit cannot see)
+    min_sigma_m: 0.001        # floor on each axis' standard deviation, m

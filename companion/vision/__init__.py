@@ -1,0 +1,1 @@
+"""Vision (shell): capture, marker detection and pose, calibration, camera geometry -> PositionFix."""
