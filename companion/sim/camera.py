@@ -172,9 +172,7 @@ class PlaneRenderer:
         return np.asarray(np.clip(np.rint(image), 0, 255).astype(np.uint8))
 
 
-def _background(
-    size: tuple[int, int], s: RenderSettings, rng: np.random.Generator
-) -> Float32Array:
+def _background(size: tuple[int, int], s: RenderSettings, rng: np.random.Generator) -> Float32Array:
     """Return the scene behind the planes: a uniform level with ``s.clutter`` random shapes (seeded).
 
     The shapes (rectangles, ellipses, lines of random grey) give the detector's thresholding real
