@@ -19,6 +19,7 @@ from companion.errors import CompanionError, ConfigError
 COMMAND_MODULES = (
     "companion.commands.sim",
     "companion.commands.config_cmd",
+    "companion.commands.calibrate",
 )
 
 

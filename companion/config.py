@@ -170,6 +170,7 @@ class SyntheticCameraConfig(Section, frozen=True):
     illumination_gradient: Annotated[float, msgspec.Meta(ge=-0.9, le=0.9)] = 0.0
     #: Random shapes drawn behind the markers (contours the detector must reject); 0 = a plain background.
     clutter: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
+    #: Planes are drawn at least this many times finer, then area-averaged (small ones up to 16 times).
     supersample: Annotated[int, msgspec.Meta(ge=1, le=16)] = 4
     seed: int = 0
 

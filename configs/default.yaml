@@ -65,7 +65,7 @@ camera:                       # where frames come from (companion.vision.camera)
     white: 0.85               # reflectance of the printed white
     illumination_gradient: 0.0  # lighting change across the image width, fraction of the mean
     clutter: 0                # random shapes drawn behind the markers (contours the detector must reject)
-    supersample: 4            # anti-aliasing: planes are drawn this many times finer, then area-averaged
+    supersample: 4            # anti-aliasing: planes are drawn at least this many times finer (small ones up to 16), then area-averaged
     seed: 0                   # noise and clutter seed
 
 vision:                       # marker detection and pose (companion.vision)

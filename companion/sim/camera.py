@@ -5,7 +5,7 @@ chain. The renderer is independent of MAVLink: it takes a true pose (vehicle pos
 wxyz, FLU in ENU) and the camera geometry + intrinsics of the same config the detector uses.
 
 Corners are geometrically exact: every textured plane (a marker with its white quiet zone, or a ChArUco
-board) is drawn by ``cv2.warpPerspective`` into a region ``supersample`` times finer than the image, then
+board) is drawn by ``cv2.warpPerspective`` into a region 4-16 times finer than the image, then
 box-filtered down (``cv2.INTER_AREA``), so each pixel holds the area average of the scene over it, with
 OpenCV's pixel-centre convention (pixel (0, 0) covers [-0.5, 0.5]^2). Lens distortion, when configured, is
 applied by remapping the pinhole image. Then lighting (gain and a horizontal gradient), a Gaussian blur
@@ -36,6 +36,9 @@ UInt8Array = npt.NDArray[np.uint8]
 #: Texture pixels per marker cell; the quiet zone around a marker is one cell wide.
 _CELL_TEXELS = 24
 _QUIET_ZONE_CELLS = 1
+#: Supersampling grows up to this for small planes, keeping the fine region within _FINE_ROI_PX a side.
+_MAX_SUPERSAMPLE = 16
+_FINE_ROI_PX = 512
 #: Planes closer to the camera than this are not drawn, m.
 _NEAR_M = 0.01
 
@@ -216,7 +219,9 @@ def _draw_plane(
     y1 = min(math.ceil(uv[:, 1].max()) + 2, h)
     if x1 <= x0 or y1 <= y0:
         return
-    S = s.supersample
+    # Finer for small planes (their edges matter most; the cost stays ~0.25 Mpx): edge positions come out
+    # within ~0.03 px / (S / 4) for axis-aligned edges, the worst case.
+    S = max(s.supersample, min(_MAX_SUPERSAMPLE, _FINE_ROI_PX // max(x1 - x0, y1 - y0)))
     # Plane (x, y, 1) -> image pixel: K [r1 r2 t]; texture -> plane: texture_to_plane; image -> fine ROI:
     # fine X = S (x - x0) + (S - 1) / 2 puts fine pixel centres at the centres of the S x S sub-pixels.
     H_plane = K @ np.column_stack([T_CP.R[:, 0], T_CP.R[:, 1], T_CP.t_m])

@@ -199,7 +199,8 @@ class PoseEstimate:
     tvec_m: FloatArray
     #: RMS over corners of the reprojection error (distance), px.
     reprojection_rms_px: float
-    #: The other IPPE solution's RMS, px (None when the solver gives one solution).
+    #: The other IPPE solution's rotation R_CO and RMS, px (None when the solver gives one solution).
+    alternative_rotation_co: FloatArray | None
     alternative_rms_px: float | None
     #: 6x6 covariance of (rvec [rad], tvec [m]) of T_CO.
     covariance: FloatArray
@@ -257,7 +258,7 @@ class PoseSolver:
                 admissible, key=lambda c: rotation_angle_rad(rotation_from_rvec(c[0]), predicted_R_CO)
             )
         rvec, tvec, rms = chosen
-        others = [c[2] for c in candidates if c is not chosen]
+        others = [c for c in candidates if c is not chosen]
         covariance = self._covariance(object_points, image_points, rvec, tvec)
         if covariance is None:
             return None
@@ -266,7 +267,8 @@ class PoseSolver:
             rvec=rvec,
             tvec_m=tvec,
             reprojection_rms_px=rms,
-            alternative_rms_px=others[0] if others else None,
+            alternative_rotation_co=rotation_from_rvec(others[0][0]) if others else None,
+            alternative_rms_px=others[0][2] if others else None,
             covariance=covariance,
             marker_ids=tuple(o.marker_id for o in observations),
             prediction_overrode_error=chosen is not candidates[0],
