@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep"]
+GROUPS = ["control", "lockstep", "vision"]
 
 
 def machine() -> dict[str, Any]:

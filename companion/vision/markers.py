@@ -146,6 +146,11 @@ class MarkerDetector:
         self._distorted = calibration.has_distortion
         self._size = calibration.image_size
 
+    @property
+    def cv_detector(self) -> Any:
+        """Return the underlying cv2.aruco.ArucoDetector (for benchmarks and diagnostics)."""
+        return self._detector
+
     def _undistort(self, points_px: FloatArray) -> FloatArray:
         """Return (N, 2) distorted pixel coordinates as ideal pinhole pixel coordinates."""
         return undistort_points(points_px, self._calibration)

@@ -135,7 +135,8 @@ def refine_corners_by_edges(
     trapezoid[[0, -1]] *= 0.5
     # Stay clear of the corners, where the neighbouring edge's blur reaches in.
     margin = np.minimum(0.45, (half_width + 1.5) / length)  # (E,)
-    n_samples = int(np.clip(length.min() / 1.5, 4, 40))
+    # Dense (every 0.5 px) so that the samples cover all pixel phases: sparse ones alias on slanted edges.
+    n_samples = int(np.clip(length.min() / 0.5, 8, 64))
     t = margin[:, None] + (1.0 - 2.0 * margin[:, None]) * np.linspace(0.0, 1.0, n_samples)[None, :]  # (E, S)
     base = a[:, None, :] + (t * length[:, None])[..., None] * d[:, None, :]  # (E, S, 2)
     shift = np.zeros(t.shape)
