@@ -40,8 +40,8 @@ def test_that_a_noise_free_10cm_marker_is_located_within_5mm_at_2m_and_the_table
     for r, e in table.items():
         print(f"range {r:.1f} m: mean {e.mean():.2f} mm, max {e.max():.2f} mm")
     assert table[2.0].max() < 5.0
-    # Not only at 2 m: the edge refinement keeps the whole 1-3 m span within a centimetre on average.
-    assert all(e.mean() < 10.0 for e in table.values())
+    # Not only at 2 m: the edge refinement keeps the whole 1-3 m span below a millimetre on average.
+    assert all(e.mean() < 1.0 for e in table.values())
 
 
 def test_that_the_edge_refinement_removes_the_range_bias_of_the_raw_corners() -> None:
