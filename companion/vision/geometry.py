@@ -75,7 +75,11 @@ class Pose:
         return np.asarray(p @ self.R.T + self.t_m)
 
     def quaternion_wxyz(self) -> FloatArray:
-        """Return the rotation as a unit wxyz quaternion (w >= 0), through the Z-Y-X Euler angles."""
+        """Return the rotation as a unit wxyz quaternion (w >= 0), through the Z-Y-X Euler angles.
+
+        companion.frames has no matrix-to-quaternion map; the Euler route loses roll/yaw at pitch = +-90 deg
+        exactly (not a multirotor attitude).
+        """
         return quaternion_normalise(quaternion_from_euler(euler_from_rotation_matrix(self.R)))
 
 
