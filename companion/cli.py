@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "companion.commands.plan",
     "companion.commands.mission",
     "companion.commands.vehicle_sim",
+    "companion.commands.calibrate",
 )
 
 
