@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.daemon.channels import DropOldestQueue, Mailbox
+from companion.channels import DropOldestQueue, LatestMailbox
 from companion.daemon.clock import LoopStats, ManualClock, MonotonicClock, ticker
 from companion.daemon.notify import Notifier
 
@@ -39,12 +39,13 @@ def test_that_a_notify_socket_that_vanished_is_counted_not_raised(tmp_path: Path
     assert not n.watchdog() and n.errors == 1
 
 
-def test_that_a_mailbox_keeps_the_latest_and_counts_overwrites() -> None:
-    box: Mailbox[int] = Mailbox("m")
+def test_that_a_mailbox_take_returns_only_unread_values_without_waiting() -> None:
+    box: LatestMailbox[int] = LatestMailbox("m")
+    assert box.take() is None
     box.put(1)
     box.put(2)
-    assert box.take() == 2 and box.take() is None
-    assert box.stats() == {"put": 2, "dropped": 1, "depth": 0}
+    assert box.take() == 2 and box.take() is None and box.peek() == 2
+    assert (box.puts, box.drops) == (2, 1)
 
 
 def test_that_a_drop_oldest_queue_bounds_its_depth_and_counts_drops() -> None:
@@ -52,7 +53,7 @@ def test_that_a_drop_oldest_queue_bounds_its_depth_and_counts_drops() -> None:
     for i in range(10):
         q.put(i)
     assert q.drain() == [7, 8, 9]
-    assert q.stats()["dropped"] == 7 and q.stats()["max_depth"] == 3
+    assert q.stats()["drops"] == 7 and q.stats()["max_depth"] == 3
 
 
 def test_that_the_ticker_skips_missed_ticks_instead_of_bursting() -> None:

@@ -16,7 +16,7 @@ from companion.control.command import AttitudeThrustCommand
 from companion.errors import ConfigError, LinkError
 from companion.link import px4
 from companion.link.codec import dialect
-from companion.link.mailbox import LatestMailbox
+from companion.channels import LatestMailbox
 from companion.link.telemetry import (
     GeodeticOrigin,
     RemoteClock,

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from companion.control.command import AttitudeThrustCommand
-from companion.link.mailbox import LatestMailbox
+from companion.channels import LatestMailbox
 from companion.link.px4 import CommandResult
 from companion.link.telemetry import BatteryState, GroundTruth, LocalPosition, VehicleStatus
 from companion.messages import AttitudeSample, ImuSample, PositionFix

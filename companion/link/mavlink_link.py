@@ -22,7 +22,7 @@ from companion.errors import LinkError
 from companion.link import px4
 from companion.link.base import SetpointWatchdog
 from companion.link.codec import MavlinkCodec, MavlinkMessage, dialect, load_signing_key
-from companion.link.mailbox import LatestMailbox
+from companion.channels import LatestMailbox
 from companion.link.px4 import CommandLong, CommandResult, CommandTracker
 from companion.link.telemetry import (
     BatteryState,

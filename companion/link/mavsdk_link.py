@@ -30,7 +30,7 @@ from companion.control.command import AttitudeThrustCommand
 from companion.errors import LinkError
 from companion.link import px4
 from companion.link.base import SetpointWatchdog
-from companion.link.mailbox import LatestMailbox
+from companion.channels import LatestMailbox
 from companion.link.px4 import CommandResult
 from companion.link.telemetry import BatteryState, LandedState, LocalPosition, VehicleStatus
 from companion.link.transport import parse_connection

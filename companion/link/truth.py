@@ -15,7 +15,7 @@ from collections.abc import Callable
 from companion.config import TruthConfig
 from companion.link import px4
 from companion.link.codec import MavlinkCodec, dialect
-from companion.link.mailbox import LatestMailbox
+from companion.channels import LatestMailbox
 from companion.link.telemetry import GeodeticOrigin, GroundTruth, ground_truth_from_hil
 from companion.link.transport import parse_connection
 from companion.link.udp import UdpTransport
