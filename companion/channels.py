@@ -94,4 +94,9 @@ class DropOldestQueue(Generic[T]):
 
     def stats(self) -> dict[str, int]:
         """Return the counters for ``status``."""
-        return {"puts": self.puts, "drops": self.drops, "depth": len(self._items), "max_depth": self.max_depth}
+        return {
+            "puts": self.puts,
+            "drops": self.drops,
+            "depth": len(self._items),
+            "max_depth": self.max_depth,
+        }

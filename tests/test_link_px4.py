@@ -11,12 +11,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from companion import frames
+from companion.channels import LatestMailbox
 from companion.config import load_config
 from companion.control.command import AttitudeThrustCommand
 from companion.errors import ConfigError, LinkError
 from companion.link import px4
 from companion.link.codec import dialect
-from companion.channels import LatestMailbox
 from companion.link.telemetry import (
     GeodeticOrigin,
     RemoteClock,

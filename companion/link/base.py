@@ -29,8 +29,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Protocol
 
-from companion.control.command import AttitudeThrustCommand
 from companion.channels import LatestMailbox
+from companion.control.command import AttitudeThrustCommand
 from companion.link.px4 import CommandResult
 from companion.link.telemetry import BatteryState, GroundTruth, LocalPosition, VehicleStatus
 from companion.messages import AttitudeSample, ImuSample, PositionFix

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from companion import frames
+from companion.channels import LatestMailbox
 from companion.config import LinkConfig
 from companion.control.command import AttitudeThrustCommand
 from companion.errors import LinkError
 from companion.link import px4
 from companion.link.base import SetpointWatchdog
 from companion.link.codec import MavlinkCodec, MavlinkMessage, dialect, load_signing_key
-from companion.channels import LatestMailbox
 from companion.link.px4 import CommandLong, CommandResult, CommandTracker
 from companion.link.telemetry import (
     BatteryState,

@@ -25,12 +25,12 @@ from typing import Any
 import numpy as np
 
 from companion import frames
+from companion.channels import LatestMailbox
 from companion.config import LinkConfig
 from companion.control.command import AttitudeThrustCommand
 from companion.errors import LinkError
 from companion.link import px4
 from companion.link.base import SetpointWatchdog
-from companion.channels import LatestMailbox
 from companion.link.px4 import CommandResult
 from companion.link.telemetry import BatteryState, LandedState, LocalPosition, VehicleStatus
 from companion.link.transport import parse_connection

@@ -12,10 +12,10 @@ import asyncio
 import time
 from collections.abc import Callable
 
+from companion.channels import LatestMailbox
 from companion.config import TruthConfig
 from companion.link import px4
 from companion.link.codec import MavlinkCodec, dialect
-from companion.channels import LatestMailbox
 from companion.link.telemetry import GeodeticOrigin, GroundTruth, ground_truth_from_hil
 from companion.link.transport import parse_connection
 from companion.link.udp import UdpTransport
