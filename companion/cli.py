@@ -17,6 +17,7 @@ from companion.errors import CompanionError, ConfigError
 
 #: Subcommand modules, each with ``register(subparsers, common)`` and a ``run(args) -> int`` set as default.
 COMMAND_MODULES = (
+    "companion.commands.run",
     "companion.commands.sim",
     "companion.commands.config_cmd",
     "companion.commands.report",

@@ -166,6 +166,10 @@ class ExecutiveConfig(Section, frozen=True):
     max_yaw_rate_deg_s: Positive = 30.0
     failsafe_action: Literal["land", "stop_streaming"] = "land"
     max_fix_age_s: Positive = 2.5
+    #: The estimate is unfit to fly on beyond this position standard deviation (largest axis), m.
+    max_position_sigma_m: Positive = 0.15
+    #: ... or after this many camera fixes in a row refused by the gate.
+    max_consecutive_rejections: Annotated[int, msgspec.Meta(ge=1)] = 10
     geofence: GeofenceConfig | None = None
     geofence_margin_m: NonNegative = 0.5
     land_confirm_timeout_s: Positive = 5.0

@@ -39,7 +39,8 @@ _XYZ = ("x", "y", "z")
 _V = ("vx", "vy", "vz")
 _E = ("roll", "pitch", "yaw")
 
-#: The columns of flight.csv, in order. String columns: ``state``, ``phase``.
+#: The columns of flight.csv, in order. ``t_s`` is when the tick ran (every value of the row refers to it),
+#: ``tick_s`` when it was due on the 100 Hz grid. String columns: ``state``, ``phase``.
 COLUMNS: tuple[str, ...] = (
     "t_s",
     "tick_s",
@@ -66,6 +67,7 @@ COLUMNS: tuple[str, ...] = (
     "lateness_ms",
     "work_ms",
     "latency_ms",
+    "pipeline_ms",
 )
 _STRING_COLUMNS = {"state", "phase"}
 
@@ -79,7 +81,8 @@ def _format(value: object) -> str:
         return "1" if value else "0"
     if isinstance(value, float | int | np.floating | np.integer):
         v = float(value)
-        return "nan" if not math.isfinite(v) else f"{v:.7g}"
+        # 10 significant digits: microseconds on a monotonic clock of days, micrometres on positions.
+        return "nan" if not math.isfinite(v) else f"{v:.10g}"
     raise TypeError(f"cannot log {type(value).__name__}")
 
 

@@ -30,12 +30,12 @@ def _percentile(values: np.ndarray, q: float) -> float:
 
 def loop_figures(columns: dict[str, Any]) -> dict[str, float]:
     """Return the control loop's period jitter and lateness percentiles (ms) and latency median (ms)."""
-    tick = np.asarray(columns["tick_s"], dtype=np.float64)
-    t = np.asarray(columns["t_s"], dtype=np.float64)
+    due = np.asarray(columns["tick_s"], dtype=np.float64)  # the grid time each tick was due
+    t = np.asarray(columns["t_s"], dtype=np.float64)  # when it actually ran (the time its values refer to)
     out: dict[str, float] = {}
-    if len(tick) > 2:
-        nominal = float(np.median(np.diff(t))) if len(t) > 2 else math.nan
-        jitter = np.abs(np.diff(tick) - nominal) * 1000.0
+    if len(t) > 2:
+        nominal = float(np.median(np.diff(due)))
+        jitter = np.abs(np.diff(t) - nominal) * 1000.0
         out["loop_period_ms"] = nominal * 1000.0
         out["loop_jitter_p50_ms"] = _percentile(jitter, 50)
         out["loop_jitter_p90_ms"] = _percentile(jitter, 90)
@@ -48,6 +48,10 @@ def loop_figures(columns: dict[str, Any]) -> dict[str, float]:
     latency = np.asarray(columns["latency_ms"], dtype=np.float64)
     out["latency_ms_median"] = _percentile(latency, 50)
     out["latency_ms_p90"] = _percentile(latency, 90)
+    # What the daemon adds: frame handed over by the camera -> the command that first used its fix.
+    pipeline = np.asarray(columns["pipeline_ms"], dtype=np.float64)
+    out["added_latency_ms_median"] = _percentile(pipeline, 50)
+    out["added_latency_ms_p90"] = _percentile(pipeline, 90)
     return out
 
 

@@ -123,6 +123,8 @@ executive:                    # the mission state machine (companion/executive.p
   max_yaw_rate_deg_s: 30.0    # yaw turn on the way to the first point, deg/s
   failsafe_action: land       # land (PX4 LAND) | stop_streaming (PX4's COM_OBL_RC_ACT after COM_OF_LOSS_T)
   max_fix_age_s: 2.5          # failsafe when the last camera fix is older, s (shorter gaps are flown on prediction)
+  max_position_sigma_m: 0.15  # the estimate is unfit to fly on beyond this position sigma (largest axis), m
+  max_consecutive_rejections: 10   # ... or after this many camera fixes in a row refused by the gate
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
   land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s

@@ -1,7 +1,8 @@
-"""``companion mission validate|import``: check a mission file offline, or import a QGroundControl plan.
+"""``companion mission validate|import|upload|show``: mission files offline, and the daemon's mission.
 
-Structured as sub-subcommands so that the operator commands talking to the daemon (``upload``, ``show``)
-sit beside these; they share :func:`companion.missions.load_and_plan`.
+``validate`` and ``import`` work offline; ``upload`` validates locally (the same
+:func:`companion.missions.load_and_plan` the daemon uses) and then sends the mission over the control
+socket, where the daemon validates and plans it again before storing it; ``show`` prints what it holds.
 """
 
 from __future__ import annotations
@@ -11,15 +12,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import yaml
 
+from companion.commands import ops
 from companion.errors import MissionError
 from companion.missions import MISSION_VERSION, load_and_plan, parse_origin, read_qgc_plan
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
     """Add the ``mission`` subcommand and its ``validate`` and ``import`` actions."""
-    p = sub.add_parser("mission", help="validate or import mission files")
+    p = sub.add_parser("mission", help="validate, import, upload or show missions")
     actions = p.add_subparsers(dest="mission_command", metavar="ACTION", required=True)
 
     v = actions.add_parser(
@@ -44,6 +47,24 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     i.add_argument("--max-normal-g", type=float, default=0.3, metavar="N", help="normal g-force limit n")
     i.add_argument("-o", "--out", type=Path, metavar="FILE", help="write here (default: stdout)")
     i.set_defaults(run=run_import)
+
+    u = actions.add_parser(
+        "upload",
+        parents=[common],
+        help="validate a mission here, then upload it to the running daemon (stored for the next flight)",
+    )
+    u.add_argument("file", type=Path, metavar="FILE", help="mission file (YAML)")
+    u.add_argument("--origin", metavar="LAT,LON[,ALT]", help="local origin for a mission's qgc_plan")
+    u.add_argument(
+        "--socket", type=Path, help="control socket (default: daemon.control_socket of the config)"
+    )
+    u.set_defaults(run=run_upload)
+
+    s = actions.add_parser("show", parents=[common], help="print the mission the daemon holds")
+    s.add_argument(
+        "--socket", type=Path, help="control socket (default: daemon.control_socket of the config)"
+    )
+    s.set_defaults(run=run_show)
 
 
 def run_validate(args: argparse.Namespace) -> int:
@@ -87,4 +108,41 @@ def run_import(args: argparse.Namespace) -> int:
         args.out.write_text(text, encoding="utf-8")
     else:
         sys.stdout.write(text)
+    return 0
+
+
+def upload_text(path: Path, origin_text: str | None = None) -> str:
+    """Return the YAML text to upload for a mission file: the file itself, or with a QGC plan resolved."""
+    origin = parse_origin(origin_text) if origin_text else None
+    mission, route = load_and_plan(path, origin)
+    if mission.qgc_plan is None:
+        return path.read_text(encoding="utf-8")
+    # The daemon cannot read files next to the operator's mission: send the imported points instead.
+    doc = msgspec.to_builtins(mission)
+    for key in ("qgc_plan", "origin"):
+        doc.pop(key, None)
+    doc["points"] = [[float(x), float(y)] for x, y in route.points_m]
+    doc["frame"] = "enu"
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+
+
+def run_upload(args: argparse.Namespace) -> int:
+    """Validate FILE locally, upload it; exit 1 with the reason when it is invalid or refused."""
+    try:
+        text = upload_text(args.file, args.origin)
+    except MissionError as exc:
+        print(f"companion: mission invalid: {exc}", file=sys.stderr)
+        return 1
+    reply = ops.call(args, {"cmd": "mission.upload", "text": text, "name": args.file.name})
+    print(
+        f"uploaded mission {reply.get('name')}: {reply.get('length_m')} m, {reply.get('corners')} corners, "
+        f"{reply.get('duration_s')} s"
+    )
+    return 0
+
+
+def run_show(args: argparse.Namespace) -> int:
+    """Print the daemon's mission text (exit 1 when it holds none)."""
+    reply = ops.call(args, {"cmd": "mission.show"})
+    sys.stdout.write(str(reply.get("text", "")))
     return 0

@@ -24,17 +24,21 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "sim",
         parents=[common],
         help="fly a scenario in simulation and print the figures",
-        description="Fly a benchmark scenario (configs/scenarios/) and print hover std, tracking and "
-        "cross-track errors. --lockstep steps the pure core on a simulated clock, faster than real time.",
+        description="Without --lockstep: start the embedded simulated vehicle (a PX4-like MAVLink peer on "
+        "loopback UDP), run the real daemon against it with the synthetic camera, upload the scenario's "
+        "mission, fly it to the landing, write the flight log and its report, print the figures. "
+        "With --lockstep: step the pure core on a simulated clock, faster than real time.",
     )
     p.add_argument(
         "--lockstep", action="store_true", help="batch simulation on a simulated clock (no sockets)"
     )
     p.add_argument(
         "--scenario",
-        default="hover",
-        help=f"scenario name or file (known: {', '.join(available_scenarios())})",
+        help=f"scenario name or file (default: paper-fig4, hover with --lockstep; known: "
+        f"{', '.join(available_scenarios())})",
     )
+    p.add_argument("--mission", type=Path, metavar="FILE", help="fly this mission instead of the scenario's")
+    p.add_argument("--timeout", type=float, default=300.0, metavar="S", help="give up (and land) after S")
     p.add_argument("--law", choices=["full_order", "paper"], help="control law (default: from the config)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as one JSON object")
@@ -80,13 +84,8 @@ def run(args: argparse.Namespace) -> int:
     base = load_config(args.config, overrides)  # validates the user's file and --set before anything runs
     configure_logging(base.logging)
     if not args.lockstep:
-        print(
-            "companion sim: the real-time simulation (daemon + simulated vehicle over UDP) is not built yet; "
-            "run with --lockstep",
-            file=sys.stderr,
-        )
-        return 2
-    scenario = load_scenario(args.scenario)
+        return run_realtime(args, overrides)
+    scenario = load_scenario(args.scenario or "hover")
     config = scenario_config(scenario, args.config, overrides)
     result = run_lockstep(scenario, config, seed=args.seed)
     print(format_metrics(result.metrics))
@@ -104,3 +103,56 @@ def run(args: argparse.Namespace) -> int:
         write_record(args.log, result.record, meta, events)
         print(f"  flight log   {args.log}")
     return 0 if result.metrics.completed else 1
+
+
+def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
+    """Fly the scenario's mission with the real daemon against the simulated vehicle; exit 0 on success."""
+    from companion.sim.realtime import progress_line, run_realtime_sim
+
+    tty = sys.stdout.isatty()
+
+    def progress(status: dict[str, Any], elapsed_s: float) -> None:
+        if tty:
+            print("\r" + progress_line(status, elapsed_s), end="", flush=True)
+
+    log_root = (args.log or Path.cwd()).resolve()
+    result = run_realtime_sim(
+        args.scenario or "paper-fig4",
+        mission=args.mission,
+        config_path=args.config,
+        overrides=overrides,
+        log_dir=log_root,
+        seed=args.seed,
+        timeout_s=args.timeout,
+        progress=progress,
+    )
+    if tty:
+        print()
+    m = result.metrics
+    name = args.scenario or "paper-fig4"
+    print(f"scenario {name} (law {m.get('law', '?')}), real time over UDP: {result.outcome}")
+    if m:
+
+        def mm(key: str) -> str:
+            v = m.get(key)
+            return "n/a" if v is None else f"{float(v) * 1000:.1f} mm"
+
+        print(f"  hover std    {mm('hover_std_m')}")
+        print(f"  tracking     RMS {mm('track_rms_m')}, max {mm('track_max_m')}")
+        print(f"  cross-track  RMS {mm('crosstrack_rms_m')}, max {mm('crosstrack_max_m')}")
+
+        def ms(key: str) -> str:
+            v = m.get(key)
+            return "n/a" if v is None else f"{float(v):.2f} ms"
+
+        print(
+            f"  loop         jitter p50 {ms('loop_jitter_p50_ms')}, p90 {ms('loop_jitter_p90_ms')}, "
+            f"p99 {ms('loop_jitter_p99_ms')}; {int(m.get('late_ticks_over_2ms') or 0)} ticks > 2 ms late"
+        )
+        print(
+            f"  latency      capture -> setpoint median {ms('latency_ms_median')}, p90 {ms('latency_ms_p90')}"
+        )
+        print(f"  report       {result.log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")
+    if args.json and m:
+        args.json.write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+    return 0 if result.completed else 1
