@@ -283,38 +283,37 @@ def write_record(
     """Write a finished flight record (e.g. a lockstep run) as a flight log directory; return it."""
     names = {code: p.value for p, code in PHASE_CODES.items()}
     writer = FlightLogWriter(directory, meta, queue_rows=len(record.t_s) + 16)
-    nan3 = (math.nan,) * 3
+    vectors = {
+        "ref_{}_m": record.ref_position_m,
+        "ref_{}_m_s": record.ref_velocity_m_s,
+        "est_{}_m": record.est_position_m,
+        "est_{}_m_s": record.est_velocity_m_s,
+        "true_{}_m": record.true_position_m,
+        "true_{}_m_s": record.true_velocity_m_s,
+    }
+    angles = {
+        "est_{}_rad": record.est_euler_rad,
+        "true_{}_rad": record.true_euler_rad,
+        "cmd_{}_rad": record.cmd_euler_rad,
+    }
     for i in range(len(record.t_s)):
         phase = names.get(int(record.phase[i]), "")
-        writer.row(
-            (
-                record.t_s[i],
-                record.t_s[i],
-                "route" if phase else "",
-                phase,
-                1,
-                *record.ref_position_m[i],
-                *record.ref_velocity_m_s[i],
-                math.nan,
-                *record.est_position_m[i],
-                *record.est_velocity_m_s[i],
-                *record.est_euler_rad[i],
-                *nan3,
-                *record.true_position_m[i],
-                *record.true_velocity_m_s[i],
-                *record.true_euler_rad[i],
-                *nan3,
-                math.nan,
-                *nan3,
-                *record.cmd_euler_rad[i],
-                record.cmd_thrust_n[i],
-                record.cmd_thrust_normalised[i],
-                record.hover_thrust[i],
-                math.nan,
-                math.nan,
-                math.nan,
-            )
+        values: dict[str, object] = dict.fromkeys(COLUMNS, math.nan)
+        values.update(
+            t_s=record.t_s[i], tick_s=record.t_s[i], state="route" if phase else "", phase=phase, stream=1
         )
+        for pattern, array in vectors.items():
+            for j, axis in enumerate(("vx", "vy", "vz") if pattern.endswith("_m_s") else _XYZ):
+                values[pattern.format(axis)] = array[i, j]
+        for pattern, array in angles.items():
+            for j, axis in enumerate(_E):
+                values[pattern.format(axis)] = array[i, j]
+        values.update(
+            cmd_thrust_n=record.cmd_thrust_n[i],
+            cmd_thrust_norm=record.cmd_thrust_normalised[i],
+            hover_thrust=record.hover_thrust[i],
+        )
+        writer.row([values[c] for c in COLUMNS])
     for text in events:
         writer.event(float(record.t_s[-1]) if len(record.t_s) else 0.0, text)
     writer.close()
