@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 sim: $(STAMP)
-	$(BIN)/companion sim --lockstep --scenario hover
+	$(BIN)/companion sim
 
 lint: $(STAMP)
 	$(BIN)/ruff check companion tests bench

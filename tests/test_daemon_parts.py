@@ -29,6 +29,17 @@ def test_that_sd_notify_sends_the_systemd_datagrams(tmp_path: Path) -> None:
     server.close()
 
 
+def test_that_a_notify_socket_nobody_reads_never_blocks(tmp_path: Path) -> None:
+    path = tmp_path / "full.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(path))
+    n = Notifier({"NOTIFY_SOCKET": str(path)})
+    for _ in range(5000):  # far more than a datagram queue holds
+        n.watchdog()
+    assert n.errors > 0 and n.sent + n.errors == 5000
+    server.close()
+
+
 def test_that_sd_notify_is_silent_outside_systemd() -> None:
     n = Notifier({})
     assert not n.enabled and not n.ready() and n.watchdog_interval_s is None

@@ -35,9 +35,12 @@ class Notifier:
         if self._address is None:
             return False
         try:
-            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
+            # Non-blocking: a notify socket whose reader lags must never stall the control loop.
+            with socket.socket(
+                socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+            ) as sock:
                 sock.sendto(message.encode("utf-8"), self._address)
-        except OSError:
+        except OSError:  # includes BlockingIOError: dropped and counted
             self.errors += 1
             return False
         self.sent += 1

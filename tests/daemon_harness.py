@@ -1,0 +1,191 @@
+"""A daemon (``companion run``) and a simulated vehicle (``companion vehicle-sim``) as real subprocesses on
+loopback UDP with free ports, a notify socket standing in for systemd, and the operator CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from companion.sim.realtime import free_udp_port
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
+
+
+def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+    """Run ``companion ARGS`` and return the finished process (text output)."""
+    return subprocess.run(
+        [sys.executable, "-m", "companion.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=timeout,
+    )
+
+
+class Notify:
+    """A datagram socket set as NOTIFY_SOCKET: collects what the daemon tells "systemd"."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.setblocking(False)
+        self.messages: list[str] = []
+
+    def poll(self) -> list[str]:
+        while True:
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except BlockingIOError:
+                return self.messages
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SimRig:
+    """vehicle-sim + companion run, wired on free loopback ports, in ``tmp``."""
+
+    def __init__(
+        self, tmp: Path, *, scenario: str = "paper-fig4", extra: dict[str, Any] | None = None
+    ) -> None:
+        self.tmp = tmp
+        self.scenario = scenario
+        self.vehicle_port = free_udp_port()
+        self.companion_port = free_udp_port()
+        self.truth_port = free_udp_port()
+        self.socket = tmp / "run" / "control.sock"
+        self.state_dir = tmp / "state"
+        self.log_dir = tmp / "logs"
+        self.config_path = tmp / "companion.yaml"
+        config: dict[str, Any] = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
+        vehicle = yaml.safe_load((ROOT / "configs" / "scenarios" / f"{scenario}.yaml").read_text())["vehicle"]
+        config["vehicle"] = vehicle
+        config.setdefault("link", {})["connection"] = f"udpin:127.0.0.1:{self.companion_port}"
+        config["link"].setdefault("truth", {}).update(
+            enabled=True, listen=f"udpin:127.0.0.1:{self.truth_port}"
+        )
+        config["daemon"] = {
+            "control_socket": str(self.socket),
+            "state_dir": str(self.state_dir),
+            "log_dir": str(self.log_dir),
+            "shutdown_timeout_s": 20.0,
+        }
+        config["logging"] = {"level": "info", "format": "json"}
+        for section, values in (extra or {}).items():
+            config.setdefault(section, {}).update(values)
+        self.config_path.write_text(yaml.safe_dump(config))
+        self.notify = Notify(tmp / "notify.sock")
+        self.vehicle: subprocess.Popen[bytes] | None = None
+        self.daemon: subprocess.Popen[bytes] | None = None
+        self.daemon_log = tmp / "daemon.log"
+
+    def start_vehicle(self) -> None:
+        args = [
+            sys.executable,
+            "-m",
+            "companion.cli",
+            "vehicle-sim",
+            "--scenario",
+            self.scenario,
+            "--port",
+            str(self.vehicle_port),
+            "--companion-port",
+            str(self.companion_port),
+            "--sim-set",
+            f"truth_remote_port={self.truth_port}",
+            "--sim-set",
+            f"truth_port={free_udp_port()}",
+        ]
+        self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def start_daemon(self, watchdog_usec: int = 2_000_000) -> None:
+        env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(watchdog_usec))
+        with self.daemon_log.open("ab") as log:  # the child keeps its own copy of the descriptor
+            self.daemon = subprocess.Popen(
+                [sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path)],
+                cwd=ROOT,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+
+    def start(self) -> SimRig:
+        self.start_vehicle()
+        self.start_daemon()
+        return self
+
+    def ops(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+        return cli(*args, "--socket", str(self.socket), timeout=timeout)
+
+    def status(self) -> dict[str, Any]:
+        out = self.ops("status", "--json")
+        assert out.returncode == 0, out.stderr
+        data: dict[str, Any] = json.loads(out.stdout)
+        return data
+
+    def wait_for(
+        self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
+    ) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            if self.socket.exists():
+                try:
+                    last = self.status()
+                    if predicate(last):
+                        return last
+                except (AssertionError, json.JSONDecodeError):
+                    pass
+            assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()
+            time.sleep(0.2)
+        raise AssertionError(
+            f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
+            f"{self.daemon_text()[-3000:]}"
+        )
+
+    def daemon_text(self) -> str:
+        return self.daemon_log.read_text(errors="replace") if self.daemon_log.exists() else ""
+
+    def events(self) -> list[dict[str, Any]]:
+        out = []
+        for line in self.daemon_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return out
+
+    def flight_dirs(self) -> list[Path]:
+        root = self.log_dir / "flights"
+        return sorted(root.iterdir()) if root.exists() else []
+
+    def upload_and_start(self, mission: Path = SHORT_HOP) -> None:
+        self.wait_for(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
+        up = self.ops("mission", "upload", str(mission))
+        assert up.returncode == 0, up.stderr
+        self.wait_for(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
+        go = self.ops("start")
+        assert go.returncode == 0, go.stderr
+
+    def stop(self) -> None:
+        for proc, sig in ((self.daemon, signal.SIGTERM), (self.vehicle, signal.SIGINT)):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(sig)
+                try:
+                    proc.wait(30.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        self.notify.close()

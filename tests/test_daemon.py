@@ -1,0 +1,160 @@
+"""The daemon end to end: real processes on loopback UDP, the real detector on rendered images.
+
+Each test starts ``companion vehicle-sim`` and ``companion run`` itself (free ports) and talks to the daemon
+through the operator CLI, as a user would.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from daemon_harness import ROOT, SHORT_HOP, SimRig
+
+from companion.flightlog import read_events, read_table
+from companion.report import make_report
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[SimRig]:
+    r = SimRig(tmp_path).start()
+    try:
+        yield r
+    finally:
+        r.stop()
+
+
+def _tracking_errors(flight: Path) -> np.ndarray:
+    cols = read_table(flight / "flight.csv")
+    route = np.array([p == "route" for p in cols["phase"]])
+    p = np.stack([cols[f"true_{a}_m"] for a in "xyz"], axis=1)[route]
+    ref = np.stack([cols[f"ref_{a}_m"] for a in "xyz"], axis=1)[route]
+    ok = np.all(np.isfinite(p), axis=1)
+    return np.asarray(np.linalg.norm(p[ok] - ref[ok], axis=1))
+
+
+def test_that_companion_sim_flies_a_mission_lands_and_reports(tmp_path: Path) -> None:
+    out_json = tmp_path / "metrics.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "companion.cli",
+            "sim",
+            "--mission",
+            str(SHORT_HOP),
+            "--log",
+            str(tmp_path),
+            "--json",
+            str(out_json),
+            "--timeout",
+            "90",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=240,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
+    assert "route complete" in proc.stdout and "tracking" in proc.stdout
+    metrics = json.loads(out_json.read_text())
+    assert metrics["completed"] is True
+    flight = next((tmp_path / "flights").iterdir())
+    for name in (
+        "xy.png",
+        "z.png",
+        "velocity.png",
+        "errors.png",
+        "metrics.json",
+        "flight.csv",
+        "events.jsonl",
+    ):
+        assert (flight / name).exists(), name
+    # The bar of the full route A run (README): RMS <= 30 mm. The VM stalls for up to ~0.1 s, which shows in
+    # single worst samples only, so the test holds the RMS and the 95th percentile, not the maximum.
+    errors = _tracking_errors(flight)
+    assert len(errors) > 300
+    assert metrics["track_rms_m"] <= 0.03
+    assert float(np.percentile(errors, 95)) <= 0.06
+    assert metrics["latency_ms_median"] is not None and metrics["loop_jitter_p50_ms"] < 1.0
+
+
+def test_that_the_daemon_speaks_sd_notify_and_a_bad_mission_is_refused_without_harm(rig: SimRig) -> None:
+    rig.wait_for(lambda s: s["state"] in ("ready", "wait_estimator"), 40.0, "link up")
+    messages = rig.notify.poll()
+    assert any(m.startswith("READY=1") for m in messages)
+    time.sleep(2.5)
+    messages = rig.notify.poll()
+    assert sum(m == "WATCHDOG=1" for m in messages) >= 2, messages  # WATCHDOG_USEC 2 s: pet every second
+    assert any(m.startswith("STATUS=") for m in messages)
+
+    bad = rig.tmp / "bad.yaml"
+    bad.write_text(SHORT_HOP.read_text().replace("speed_m_s: 0.4", "speed_m_s: -0.4"))
+    out = rig.ops("mission", "upload", str(bad))
+    assert out.returncode == 1 and "speed_m_s" in out.stderr and "Traceback" not in out.stderr
+    # The same refusal from the daemon itself, bypassing the CLI's own check:
+    from companion.daemon.control_socket import request
+
+    reply = request(rig.socket, {"cmd": "mission.upload", "text": bad.read_text()})
+    assert reply["ok"] is False and "speed_m_s" in reply["error"]
+    status = rig.status()
+    assert status["mission"] is None and status["state"] in ("ready", "wait_estimator", "wait_link")
+    good = rig.ops("mission", "upload", str(SHORT_HOP))
+    assert good.returncode == 0 and "short-hop" in good.stdout
+    assert rig.ops("mission", "show").stdout.startswith("# A short hop")
+
+    assert rig.daemon is not None
+    rig.daemon.send_signal(signal.SIGTERM)
+    assert rig.daemon.wait(30.0) == 0
+    assert "STOPPING=1" in rig.notify.poll()
+
+
+def test_that_sigterm_mid_flight_lands_first_and_leaves_a_complete_log(rig: SimRig) -> None:
+    rig.upload_and_start()
+    rig.wait_for(lambda s: s["state"] == "route", 40.0, "the route to start")
+    assert rig.daemon is not None
+    rig.daemon.send_signal(signal.SIGTERM)
+    assert rig.daemon.wait(40.0) == 0
+    texts = [e.get("transition", "") for e in rig.events()]
+    assert any("shutdown: land first" in t for t in texts), texts
+    assert any("landed and disarmed" in t for t in texts), texts
+    flight = rig.flight_dirs()[-1]
+    events = [e["event"] for e in read_events(flight / "events.jsonl")]
+    assert any("shutdown: land first" in e for e in events) and events[-1].startswith("log closed")
+    metrics = make_report(flight)
+    assert metrics["rows"] > 200 and metrics["completed"] is False
+
+
+def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_not_resume(
+    rig: SimRig,
+) -> None:
+    rig.upload_and_start()
+    rig.wait_for(lambda s: s["state"] == "route", 40.0, "the route to start")
+    time.sleep(1.5)
+    assert rig.daemon is not None
+    rig.daemon.kill()  # SIGKILL: nothing is flushed or closed on the way out
+    rig.daemon.wait()
+    flight = rig.flight_dirs()[-1]
+    cols = read_table(flight / "flight.csv")
+    route_rows = sum(1 for p in cols["phase"] if p == "route")
+    assert route_rows >= 50, "the flight log must hold the route up to (about) a second before the kill"
+    assert make_report(flight)["rows"] == len(cols["t_s"])
+
+    before = len(rig.events())
+    rig.start_daemon()  # what systemd's Restart=on-failure does
+    status = rig.wait_for(lambda s: s["state"] in ("ready", "wait_estimator", "wait_link"), 40.0, "restart")
+    assert status["previous_run"]["state"] == "route"
+    time.sleep(3.0)
+    status = rig.status()
+    assert status["state"] not in ("engaging", "takeoff", "route"), "it must not resume the flight by itself"
+    assert status["link"]["mode"] != "OFFBOARD"
+    after = rig.events()[before:]
+    assert any(e.get("event") == "previous run ended during a flight; not resuming it" for e in after)
+    assert not [e for e in after if e.get("event") == "autopilot request"], "no arm/OFFBOARD after a restart"
