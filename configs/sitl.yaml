@@ -28,3 +28,20 @@ link:
     listen: udpin:127.0.0.1:19410
     rate_hz: 100.0            # SIH sends 25 Hz until asked (SET_MESSAGE_INTERVAL from this socket)
     origin: {latitude_deg: 47.397742, longitude_deg: 8.545594, altitude_m: 489.4}   # SIH_LOC_* defaults
+
+camera:
+  source: synthetic           # rendered from SIH's truth and found by the real detector
+  fps: 20.0
+
+control:
+  law: full_order             # the model above carries PX4's 50 ms attitude delay: the law predicts across it
+
+executive:
+  engage: auto                # SITL needs no pilot: arm, OFFBOARD, take off
+  geofence: {min_m: [-3.0, -3.0, -0.5], max_m: [5.0, 5.0, 3.0]}
+
+daemon:
+  clock: vehicle              # SIH's lockstep clock drifts from wall time (0.86-1.05x): follow time_boot_ms
+  control_socket: /tmp/companion-sitl/control.sock
+  state_dir: /tmp/companion-sitl/state
+  log_dir: ./flights-sitl

@@ -102,3 +102,8 @@ def test_that_the_cli_exits_2_with_the_key_path_and_no_traceback(args: list[str]
     assert "Traceback" not in proc.stderr
     key = args[-1].split("=")[0]
     assert key in proc.stderr or key.split(".")[0] + ": unknown key" in proc.stderr
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_that_every_shipped_config_loads(name: str) -> None:
+    load_config(ROOT / "configs" / name)

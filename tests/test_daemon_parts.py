@@ -131,3 +131,29 @@ def test_that_a_vehicle_reboot_restarts_the_time_fit() -> None:
         model.add(500.0 + k * 0.01, 10.0 + k * 0.01)
     model.add(0.5, 10.6)
     assert model.resets == 1 and abs(model.to_vehicle(10.6) - 0.5) < 1e-9
+
+
+def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> None:
+    from companion.daemon.clock import VehicleClock
+
+    class FakeLocal(MonotonicClock):
+        def __init__(self) -> None:
+            super().__init__()
+            self.t = 1000.0
+
+        def now(self) -> float:
+            return self.t
+
+    local = FakeLocal()
+    clock = VehicleClock(local=local)
+    t_before = clock.now()
+    assert t_before == 1000.0  # no vehicle time yet: local time
+    readings = []
+    for _ in range(3000):  # 30 s of 100 Hz messages from a vehicle running at 0.9x wall time
+        local.t += 0.01
+        clock.observe(50.0 + 0.9 * (local.t - 1000.0))
+        readings.append(clock.now())
+    steps = [b - a for a, b in itertools.pairwise(readings)]
+    assert min(steps) >= 0.0 and max(steps) < 0.0125, "continuous, never backwards"
+    assert statistics.median(steps[-1000:]) == pytest.approx(0.009, rel=1e-3)
+    assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)

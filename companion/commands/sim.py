@@ -150,7 +150,9 @@ def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
             f"p99 {ms('loop_jitter_p99_ms')}; {int(m.get('late_ticks_over_2ms') or 0)} ticks > 2 ms late"
         )
         print(
-            f"  latency      capture -> setpoint median {ms('latency_ms_median')}, p90 {ms('latency_ms_p90')}"
+            f"  latency      capture -> setpoint median {ms('latency_ms_median')}, "
+            f"p90 {ms('latency_ms_p90')}; added by the daemon (frame -> setpoint) "
+            f"median {ms('added_latency_ms_median')}"
         )
         print(f"  report       {result.log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")
     if args.json and m:

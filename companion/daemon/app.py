@@ -44,7 +44,7 @@ from companion.config import (
     to_builtins,
 )
 from companion.control.command import AttitudeThrustCommand
-from companion.daemon.clock import Clock, LoopStats, MonotonicClock, ticker
+from companion.daemon.clock import Clock, LoopStats, MonotonicClock, VehicleClock, ticker
 from companion.daemon.control_socket import ControlServer
 from companion.daemon.notify import Notifier
 from companion.daemon.store import StateStore
@@ -137,13 +137,16 @@ class Daemon:
         scenario: str = "",
     ) -> None:
         self.config = config
-        self.clock: Clock = clock or MonotonicClock(spin_window_s=config.daemon.timer_spin_ms / 1000.0)
+        local = MonotonicClock(spin_window_s=config.daemon.timer_spin_ms / 1000.0)
+        self.vehicle_clock = VehicleClock(local=local) if config.daemon.clock == "vehicle" else None
+        self.clock: Clock = clock or self.vehicle_clock or local
         self.log = get_logger("daemon")
         self.notifier = Notifier(dict(environ) if environ is not None else None)
         self.store = StateStore(Path(config.daemon.state_dir))
         self.log_root = Path(config.daemon.log_dir) / "flights"
         self.scenario = scenario
-        self.link = create_link(config.link, self.clock.now)
+        observer = self.vehicle_clock.observe if self.vehicle_clock is not None and clock is None else None
+        self.link = create_link(config.link, self.clock.now, observer)
         self.truth = TruthReceiver(config.link.truth, self.clock.now) if config.link.truth.enabled else None
         self.law = build_law(config)
         self.thrust = thrust_map(config)

@@ -192,20 +192,51 @@ class VehicleTimeModel:
 
 
 class VehicleClock:
-    """A clock that follows the vehicle's time (SITL lockstep), never running backwards."""
+    """A clock that runs at the vehicle's rate (PX4 SITL's lockstep time), never backwards.
 
-    def __init__(self, model: VehicleTimeModel, local: MonotonicClock | None = None) -> None:
-        self.model = model
+    Daemon time starts as local monotonic time; once the vehicle-time fit is ready it is anchored there and
+    advances as the vehicle's clock does: ``t = anchor + (vehicle(local) - vehicle(anchor))``. So the
+    reference, the filters and the 100 Hz loop keep the vehicle's pace even when SITL runs at 0.86-1.05x
+    wall time. Feed it with :meth:`observe` for every message stamped with the vehicle's time.
+    """
+
+    def __init__(self, model: VehicleTimeModel | None = None, local: MonotonicClock | None = None) -> None:
+        self.model = model or VehicleTimeModel()
         self.local = local or MonotonicClock()
+        self._anchor_local: float | None = None
+        self._anchor_vehicle = 0.0
         self._last = -math.inf
 
+    def observe(self, vehicle_s: float) -> None:
+        """Record a message stamped ``vehicle_s`` (vehicle clock) arriving now."""
+        resets = self.model.resets
+        self.model.add(vehicle_s, self.local.now())
+        if self.model.resets != resets and self._anchor_local is not None:
+            # The vehicle rebooted: re-anchor so daemon time continues from where it is.
+            self._anchor_local = None
+        if self._anchor_local is None and self.model.ready:
+            local = self.local.now()
+            self._anchor_local = self._daemon_from_local(local)
+            self._anchor_vehicle = self.model.to_vehicle(local)
+
+    def _daemon_from_local(self, local_s: float) -> float:
+        if self._anchor_local is None:
+            return local_s
+        return self._anchor_local + (self.model.to_vehicle(local_s) - self._anchor_vehicle)
+
     def now(self) -> float:
-        """Return the vehicle's current time, s (monotonic even when the fit moves)."""
-        t = max(self.model.to_vehicle(self.local.now()), self._last)
+        """Return the daemon's time, s: local before the fit is ready, the vehicle's pace after."""
+        t = max(self._daemon_from_local(self.local.now()), self._last)
         self._last = t
         return t
 
+    def to_local(self, t_s: float) -> float:
+        """Return the local monotonic time at which the daemon clock reads ``t_s``."""
+        if self._anchor_local is None:
+            return t_s
+        return self.model.to_local(self._anchor_vehicle + (t_s - self._anchor_local))
+
     async def sleep_until(self, t_s: float) -> None:
-        """Return at vehicle time ``t_s``."""
+        """Return when the daemon clock reads ``t_s``."""
         while self.now() < t_s:
-            await self.local.sleep_until(self.model.to_local(t_s))
+            await self.local.sleep_until(self.to_local(t_s))

@@ -29,12 +29,20 @@ __all__ = [
 ]
 
 
-def create_link(config: LinkConfig, clock: Callable[[], float] = time.monotonic) -> Link:
-    """Return the configured backend (``link.backend``), not yet running."""
+def create_link(
+    config: LinkConfig,
+    clock: Callable[[], float] = time.monotonic,
+    time_observer: Callable[[float], None] | None = None,
+) -> Link:
+    """Return the configured backend (``link.backend``), not yet running.
+
+    ``time_observer`` receives the vehicle's time of each ATTITUDE message (pymavlink backend only: MAVSDK
+    does not hand out the autopilot's timestamps), for a clock that follows the vehicle.
+    """
     if config.backend == "mavsdk":
         from companion.link.mavsdk_link import MavsdkLink
 
         return MavsdkLink(config, clock)
     from companion.link.mavlink_link import MavlinkLink
 
-    return MavlinkLink(config, clock)
+    return MavlinkLink(config, clock, time_observer=time_observer)

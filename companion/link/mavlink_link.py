@@ -51,10 +51,16 @@ class MavlinkLink:
     """Link to PX4 over pymavlink's generated dialect (see :mod:`companion.link.base`)."""
 
     def __init__(
-        self, config: LinkConfig, clock: Clock = time.monotonic, transport: Transport | None = None
+        self,
+        config: LinkConfig,
+        clock: Clock = time.monotonic,
+        transport: Transport | None = None,
+        time_observer: Callable[[float], None] | None = None,
     ) -> None:
         self.config = config
         self.clock = clock
+        #: Called with the vehicle's own time (s) of every stamped message, so a clock can follow it.
+        self.time_observer = time_observer
         self._transport = (
             transport if transport is not None else open_transport(parse_connection(config.connection))
         )
@@ -155,6 +161,8 @@ class MavlinkLink:
             return
         if self._target_system and src_system != self._target_system:
             return
+        if name == "ATTITUDE" and self.time_observer is not None:
+            self.time_observer(msg.time_boot_ms * 1e-3)
         if name == "ATTITUDE":
             if self.config.attitude_message == "ATTITUDE":
                 t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
