@@ -218,6 +218,8 @@ class DaemonConfig(Section, frozen=True):
     shutdown_timeout_s: Positive = 30.0
     #: The ticker wakes this early and yields until the deadline (asyncio's timers are ~1 ms late), ms.
     timer_spin_ms: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 1.5
+    #: Python's GIL switch interval in the daemon (the default 5 ms lets the camera threads delay a tick), ms.
+    gil_switch_interval_ms: Annotated[float, msgspec.Meta(ge=0.1, le=10.0)] = 0.5
     #: local: wall-clock monotonic time; vehicle: run at the vehicle's pace (PX4 SITL's lockstep clock).
     clock: Literal["local", "vehicle"] = "local"
 

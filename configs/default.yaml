@@ -171,6 +171,7 @@ daemon:
   log_fsync: false            # also fsync each flush (protects against power loss; costs SD-card writes)
   shutdown_timeout_s: 30.0    # SIGTERM while airborne: wait this long for the landing, s
   timer_spin_ms: 1.5          # 100 Hz ticker wakes this early and yields to the deadline, ms
+  gil_switch_interval_ms: 0.5 # Python's GIL switch interval (default 5 ms would let the camera threads delay a tick), ms
   clock: local                # local (monotonic wall time) | vehicle (follow ATTITUDE.time_boot_ms: PX4 SITL's lockstep clock drifts from wall time; pymavlink backend)
 
 logging:

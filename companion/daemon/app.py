@@ -44,7 +44,7 @@ from companion.config import (
     to_builtins,
 )
 from companion.control.command import AttitudeThrustCommand
-from companion.daemon.clock import Clock, LoopStats, MonotonicClock, VehicleClock, ticker
+from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock
 from companion.daemon.control_socket import ControlServer
 from companion.daemon.notify import Notifier
 from companion.daemon.store import StateStore
@@ -194,6 +194,9 @@ class Daemon:
     async def run(self, install_signal_handlers: bool = True) -> int:
         """Run until shut down; return the process exit code."""
         loop = asyncio.get_running_loop()
+        # The camera and vision threads run Python too; with the default 5 ms GIL switch interval a tick
+        # can wait that long for the interpreter. 0.5 ms keeps the loop's lateness well under a millisecond.
+        sys.setswitchinterval(self.config.daemon.gil_switch_interval_ms / 1000.0)
         if install_signal_handlers:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self.request_stop)
@@ -253,7 +256,7 @@ class Daemon:
         shutdown_deadline = math.inf
         next_watchdog = 0.0
         next_status = 0.0
-        async for tick in ticker(self.clock, period):
+        async for tick in Ticker(self.clock, period):
             work0 = time.perf_counter()
             self.loop_stats.record(tick)
             now = tick.now_s

@@ -11,7 +11,6 @@ import asyncio
 import math
 import time
 from collections import deque
-from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -119,19 +118,35 @@ class LoopStats:
         }
 
 
-async def ticker(clock: Clock, period_s: float, start_s: float | None = None) -> AsyncIterator[Tick]:
-    """Yield ticks on the grid ``start + k * period``; a tick missed entirely is skipped, not queued."""
-    t0 = clock.now() if start_s is None else start_s
-    k = 0
-    while True:
-        await clock.sleep_until(t0 + k * period_s)
-        now = clock.now()
+class Ticker:
+    """Ticks on the grid ``t0 + k * period`` (async iteration); a missed tick is skipped, not queued."""
+
+    def __init__(self, clock: Clock, period_s: float, start_s: float | None = None) -> None:
+        self.clock = clock
+        self.period_s = period_s
+        self._t0 = start_s
+        self._k = 0
+
+    def __aiter__(self) -> Ticker:
+        return self
+
+    async def __anext__(self) -> Tick:
+        if self._t0 is None:
+            self._t0 = self.clock.now()
+        p = self.period_s
+        await self.clock.sleep_until(self._t0 + self._k * p)
+        now = self.clock.now()
         # After a stall, run once for the latest grid point that is due; the ones before it are skipped.
-        skipped = max(0, int((now - (t0 + k * period_s)) // period_s))
-        k += skipped
-        due = t0 + k * period_s
-        yield Tick(index=k, due_s=due, now_s=now, lateness_s=now - due, skipped=skipped)
-        k += 1
+        skipped = max(0, int((now - (self._t0 + self._k * p)) // p))
+        self._k += skipped
+        due = self._t0 + self._k * p
+        self._k += 1
+        return Tick(index=self._k - 1, due_s=due, now_s=now, lateness_s=now - due, skipped=skipped)
+
+
+def ticker(clock: Clock, period_s: float, start_s: float | None = None) -> Ticker:
+    """Return a :class:`Ticker` on ``clock`` (kept for callers that iterate a plain ticker)."""
+    return Ticker(clock, period_s, start_s)
 
 
 class VehicleTimeModel:
