@@ -91,7 +91,7 @@ def run() -> dict[str, float]:
     model, noise = base.settings.model, base.settings.noise
     x, P = base.x, base.P
     c = step_coefficients(model, 0.01, 15)
-    Q = process_noise_covariance(noise, 0.01, 15)
+    Q = process_noise_covariance(noise, 0.01, 15, model)
     _, F = transition(x, u, model, c)
     H = attitude_jacobian(x)
     y = attitude_residual(z_att, attitude_measurement(x))

@@ -206,44 +206,53 @@ def plant_step(
     m, g = params.mass_kg, params.gravity_m_s2
     kd = params.drag_n_per_m_s / m
     h = dt_s
-    angles0 = (float(x[6]), float(x[7]), float(x[8]))
-    rates0 = (float(x[9]), float(x[10]), float(x[11]))
-    refs = (float(u[1]), float(u[2]), angles0[2] + _wrap(float(u[3]) - angles0[2]))  # yaw the short way
+    # Python floats throughout: numpy scalars would make every operation below a numpy call (same values).
+    xs = x.tolist()
+    u0, u1, u2, u3 = u.tolist() if isinstance(u, np.ndarray) else (float(v) for v in u)
+    y0 = xs[8]
+    refs = (u1, u2, y0 + _wrap(u3 - y0))  # yaw the short way
+    Ts, ds = att.time_constant_s, att.damping
     half = [0.0, 0.0, 0.0]
     end = [0.0, 0.0, 0.0]
     end_rate = [0.0, 0.0, 0.0]
     for i in range(3):
-        a0, b0, r = angles0[i], rates0[i], refs[i]
-        p11, p12, _, _, g1, _ = attitude_transition(att.time_constant_s[i], att.damping[i], 0.5 * h)
+        a0, b0, r = xs[6 + i], xs[9 + i], refs[i]
+        p11, p12, _, _, g1, _ = attitude_transition(Ts[i], ds[i], 0.5 * h)
         half[i] = p11 * a0 + p12 * b0 + g1 * r
-        q11, q12, q21, q22, k1, k2 = attitude_transition(att.time_constant_s[i], att.damping[i], h)
+        q11, q12, q21, q22, k1, k2 = attitude_transition(Ts[i], ds[i], h)
         end[i] = q11 * a0 + q12 * b0 + k1 * r
         end_rate[i] = q21 * a0 + q22 * b0 + k2 * r
-    f = float(u[0]) / m
+    f = u0 / m
 
-    def thrust(rpy: tuple[float, float, float] | list[float]) -> tuple[float, float, float]:
-        cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
-        cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
-        cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+    def thrust(r_: float, p_: float, y_: float) -> tuple[float, float, float]:
+        cr, sr = math.cos(r_), math.sin(r_)
+        cp, sp = math.cos(p_), math.sin(p_)
+        cy, sy = math.cos(y_), math.sin(y_)
         return (sy * sr + cy * cr * sp) * f, (-cy * sr + sy * cr * sp) * f, cr * cp * f - g
 
-    a0_, am_, a1_ = thrust(angles0), thrust(half), thrust(end)
-    w0, wm, w1 = wind(t_s), wind(t_s + 0.5 * h), wind(t_s + h)
-    out = np.empty(N_STATE)
+    a0_ = thrust(xs[6], xs[7], y0)
+    am_ = thrust(half[0], half[1], half[2])
+    a1_ = thrust(end[0], end[1], end[2])
+    if wind is no_wind:
+        w0 = wm = w1 = (0.0, 0.0, 0.0)
+    else:
+        w0, wm, w1 = wind(t_s).tolist(), wind(t_s + 0.5 * h).tolist(), wind(t_s + h).tolist()
+    out = [0.0] * N_STATE
+    hh, h6 = 0.5 * h, h / 6.0
     for i in range(3):
-        v0 = float(x[3 + i])
+        v0 = xs[3 + i]
         k1 = a0_[i] + w0[i] - kd * v0
-        va = v0 + 0.5 * h * k1
+        va = v0 + hh * k1
         k2 = am_[i] + wm[i] - kd * va
-        vb = v0 + 0.5 * h * k2
+        vb = v0 + hh * k2
         k3 = am_[i] + wm[i] - kd * vb
         vc = v0 + h * k3
         k4 = a1_[i] + w1[i] - kd * vc
-        out[i] = float(x[i]) + h / 6.0 * (v0 + 2.0 * va + 2.0 * vb + vc)
-        out[3 + i] = v0 + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        out[i] = xs[i] + h6 * (v0 + 2.0 * va + 2.0 * vb + vc)
+        out[3 + i] = v0 + h6 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     out[6], out[7], out[8] = end[0], end[1], _wrap(end[2])
     out[9], out[10], out[11] = end_rate
-    return out
+    return np.array(out)
 
 
 Derivative = Callable[[float, FloatArray], FloatArray]

@@ -391,7 +391,7 @@ def test_that_filterpy_gives_the_same_results_within_1e_9_on_a_recorded_sequence
         if h <= 1e-9:
             return
         fp.x_next, fp.F = transition(fp.x, u_prev, model, step_coefficients(model, h, 15))
-        fp.Q = process_noise_covariance(noise, h, 15)
+        fp.Q = process_noise_covariance(noise, h, 15, model)
         fp.predict()
         t_prev = t
 

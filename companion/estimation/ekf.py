@@ -1,7 +1,8 @@
 """The extended Kalman filter of eq. 10: textbook kernels, and a multi-rate filter with delays and gating.
 
 Kernels (pure functions, FilterPy's symbols ``x, P, F, H, Q, R, K``): :func:`predict_covariance`,
-:func:`gain_and_nis`, :func:`joseph_update`. The filter object :class:`ExtendedKalmanFilter` adds what the
+:func:`gain_and_nis` (and :func:`gain_and_nis_direct` for a measurement of states themselves, the camera
+fix), :func:`joseph_update`. The filter object :class:`ExtendedKalmanFilter` adds what the
 paper is silent about:
 
 * **Inputs with a delay.** ``set_input(t, u)`` records the command *issued* at t; the model propagates with
@@ -40,12 +41,13 @@ from scipy.special import chdtri, erfc
 from companion.dynamics import PlantParams
 from companion.estimation.models import (
     DIST,
+    N_ATTITUDE_MEASUREMENT,
+    N_POSITION_MEASUREMENT,
     N_STATE_DISTURBANCE,
     YAW_STATE,
     ProcessNoise,
     StepCoefficients,
-    attitude_model,
-    attitude_residual,
+    attitude_innovation,
     position_jacobian,
     process_noise_covariance,
     state_size,
@@ -53,7 +55,7 @@ from companion.estimation.models import (
     transition,
     wrap,
 )
-from companion.state import N_INPUT, N_STATE, POS, VEL, VehicleState
+from companion.state import EUL, EUL_RATE, N_INPUT, POS, VEL, VehicleState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -67,10 +69,14 @@ _NIS_WINDOW = 50
 
 def predict_covariance(P: FloatArray, F: FloatArray, Q: FloatArray) -> FloatArray:
     """Return the predicted covariance F P F^T + Q, shape (n, n), exactly symmetric."""
-    P_new: FloatArray = F @ P @ F.T
-    P_new += Q
+    # Dense on purpose: a 15x15 BLAS product costs ~0.8 us, little more than numpy's per-call overhead, so
+    # F's block structure (constant attitude 2x2s, a 6x6 thrust block) only adds calls: F P F^T by blocks
+    # measured 11.9 us against 2.1 us dense.
+    M = F @ P @ F.T
+    M += Q
     # Round-off makes F P F^T slightly asymmetric; left alone the asymmetry grows and P loses definiteness.
-    P_new += P_new.T
+    # (M + M^T) into a new array: an in-place M += M.T would make numpy copy the overlapping operand first.
+    P_new: FloatArray = M + M.T
     P_new *= 0.5
     return P_new
 
@@ -80,15 +86,33 @@ def gain_and_nis(P: FloatArray, H: FloatArray, R: FloatArray, y: FloatArray) -> 
 
     NIS is NaN (and K meaningless) when S is not positive definite.
     """
-    PHt = P @ H.T
-    S = H @ PHt + R
-    m, n = H.shape
-    rhs = np.empty((m, n + 1))
-    rhs[:, 0] = y
-    rhs[:, 1:] = PHt.T
+    HP = H @ P
+    S = HP @ H.T
+    S += R
+    return _solve_gain(S, HP, y)
+
+
+def gain_and_nis_direct(
+    P: FloatArray, states: slice, R: FloatArray, y: FloatArray
+) -> tuple[FloatArray, float]:
+    """Return gain_and_nis for a direct measurement of ``states`` (H = those rows of the identity).
+
+    The camera fix (H = [I 0]): H P and H P H^T are slices of P, not products.
+    """
+    HP = P[states]
+    return _solve_gain(HP[:, states] + R, HP, y)
+
+
+def _solve_gain(S: FloatArray, HP: FloatArray, y: FloatArray) -> tuple[FloatArray, float]:
+    """Return (K, NIS) from S (m, m, overwritten) and H P (m, n)."""
+    m, n = HP.shape
     # Cholesky solve (S is symmetric positive definite) against [y | H P] at once: no explicit S^-1, and
-    # LAPACK's dposv directly is ~3x cheaper than numpy.linalg.solve at 3x3 / 6x6.
-    _, sol, info = dposv(S, rhs)
+    # LAPACK's dposv directly is ~3x cheaper than numpy.linalg.solve at 3x3 / 6x6. Built in Fortran order
+    # so that f2py hands it over without a copy.
+    rhs = np.empty((m, n + 1), order="F")
+    rhs[:, 0] = y
+    rhs[:, 1:] = HP
+    _, sol, info = dposv(S, rhs, overwrite_a=True, overwrite_b=True)
     if info != 0:
         return np.zeros((n, m)), math.nan
     nis = float(y @ sol[:, 0])
@@ -103,9 +127,9 @@ def joseph_update(
     x_new: FloatArray = x + K @ y
     I_KH = _identity(P.shape[0]) - K @ H
     # Joseph form: stays symmetric PSD under round-off and for any gain, unlike (I - K H) P.
-    P_new: FloatArray = I_KH @ P @ I_KH.T
-    P_new += K @ R @ K.T
-    P_new += P_new.T
+    M = I_KH @ P @ I_KH.T
+    M += K @ R @ K.T
+    P_new: FloatArray = M + M.T
     P_new *= 0.5
     return x_new, P_new
 
@@ -185,6 +209,8 @@ class _Node:
 
 @dataclass(slots=True)
 class _SensorStats:
+    #: The NIS gate of this sensor (gate_threshold).
+    gate: float
     accepted: int = 0
     rejected: int = 0
     too_old: int = 0
@@ -259,11 +285,9 @@ class ExtendedKalmanFilter:
         self._nodes: list[_Node] = [_Node(self._t, self._x, self._P, None)]
         self._steps: dict[float, tuple[StepCoefficients, FloatArray]] = {}
         self._H_position = position_jacobian(n)
-        self._gates = {
-            Sensor.POSITION: gate_threshold(settings.gate_sigma, 3),
-            Sensor.ATTITUDE: gate_threshold(settings.gate_sigma, 6),
-        }
-        self._stats = {Sensor.POSITION: _SensorStats(), Sensor.ATTITUDE: _SensorStats()}
+        # Per sensor (attributes rather than a dict keyed by the enum: Enum.__hash__ is Python code).
+        self._position = _SensorStats(gate_threshold(settings.gate_sigma, 3))
+        self._attitude = _SensorStats(gate_threshold(settings.gate_sigma, 6))
         self.non_finite_inputs = 0
         self.non_finite_measurements = 0
         self.replays = 0
@@ -294,12 +318,13 @@ class ExtendedKalmanFilter:
 
     def state(self) -> VehicleState:
         """Return the estimate as the controller's VehicleState, disturbance filled from the DIST states."""
-        w = self._x[DIST] if self.n == N_STATE_DISTURBANCE else None
-        return VehicleState.from_vector(self._t, self._x[:N_STATE], w)
+        x = self._x.copy()  # one private copy; the state's vectors are views on it
+        w = x[DIST] if self.n == N_STATE_DISTURBANCE else np.zeros(3)
+        return VehicleState(self._t, x[POS], x[VEL], x[EUL], x[EUL_RATE], w)
 
     def health(self) -> EstimatorHealth:
         """Return the filter's health record at its current time."""
-        pos, att = self._stats[Sensor.POSITION], self._stats[Sensor.ATTITUDE]
+        pos, att = self._position, self._attitude
         diag = np.diag(self._P)
         finite = bool(np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P)) and np.all(diag > 0.0))
 
@@ -338,15 +363,15 @@ class ExtendedKalmanFilter:
         Inputs must be recorded in time order. One that takes effect before the filter's time (issued late)
         rewinds the filter and re-propagates with it.
         """
-        uu = np.asarray(u, dtype=np.float64)
-        if uu.shape != (N_INPUT,) or not math.isfinite(t_s + float(uu.sum())):
+        uu = np.array(u, dtype=np.float64)  # a copy: the input log keeps it
+        if uu.shape != (N_INPUT,) or not math.isfinite(t_s + sum(uu.tolist())):
             self.non_finite_inputs += 1
             return False
         t_act = t_s + self._delay_s
         # Out-of-order issue times are placed at the end anyway: the newest command wins from its time on.
         t_act = max(t_act, self._u_times[-1])
         self._u_times.append(t_act)
-        self._u_values.append(uu.copy())
+        self._u_values.append(uu)
         if t_act < self._t - TIME_EPS_S:
             self._replay_from(t_act, None)
         return True
@@ -366,7 +391,7 @@ class ExtendedKalmanFilter:
                 self._steps.clear()
             cached = (
                 step_coefficients(self.settings.model, h, self.n),
-                process_noise_covariance(self.settings.noise, h, self.n),
+                process_noise_covariance(self.settings.noise, h, self.n, self.settings.model),
             )
             self._steps[h] = cached
         return cached
@@ -377,6 +402,7 @@ class ExtendedKalmanFilter:
         t = self._t
         x, P = self._x, self._P
         model, max_step = self.settings.model, self.settings.max_step_s
+        steps = self._steps
         while t_to - t > TIME_EPS_S:
             i = bisect.bisect_right(times, t + TIME_EPS_S) - 1  # the input acting from t on
             u = self._u_values[i]
@@ -386,9 +412,9 @@ class ExtendedKalmanFilter:
                 if h > max_step:
                     # Equal pieces, so the linearisation stays local without leaving a sliver at the end.
                     h = h / math.ceil(h / max_step - 1e-12)
-                coefficients, Q = self._step(h)
-                x, F = transition(x, u, model, coefficients)
-                x[YAW_STATE] = wrap(float(x[YAW_STATE]))
+                cached = steps.get(h)
+                coefficients, Q = cached if cached is not None else self._step(h)
+                x, F = transition(x, u, model, coefficients, wrap_yaw=True)
                 P = predict_covariance(P, F, Q)
                 t = seg_end if seg_end - (t + h) <= TIME_EPS_S else t + h
         self._t, self._x, self._P = t_to, x, P
@@ -397,30 +423,28 @@ class ExtendedKalmanFilter:
 
     def update_position(self, t_meas_s: float, p_m: npt.ArrayLike, R_m2: npt.ArrayLike) -> Outcome:
         """Fuse a camera position fix (ENU, m) valid at t_meas_s with covariance R_m2 (3x3, m^2)."""
-        return self._measure(Sensor.POSITION, t_meas_s, p_m, R_m2, 3)
+        # Copies: the history keeps z and R, and the caller may reuse its arrays.
+        z = np.array(p_m, dtype=np.float64)
+        return self._measure(Sensor.POSITION, self._position, t_meas_s, z, np.array(R_m2, dtype=np.float64))
 
     def update_attitude(
         self, t_meas_s: float, euler_rad: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, R: npt.ArrayLike
     ) -> Outcome:
         """Fuse the autopilot's (roll, pitch, yaw) and body rates (FLU, rad/s) valid at t_meas_s; R is 6x6."""
-        z = np.concatenate((euler_rad, body_rates_rad_s), dtype=np.float64)  # a fresh array: no copy needed
-        return self._measure(Sensor.ATTITUDE, t_meas_s, z, R, 6, fresh=True)
+        z = np.concatenate((euler_rad, body_rates_rad_s), dtype=np.float64)  # a fresh array
+        return self._measure(Sensor.ATTITUDE, self._attitude, t_meas_s, z, np.array(R, dtype=np.float64))
 
     def _measure(
-        self,
-        sensor: Sensor,
-        t_s: float,
-        z_in: npt.ArrayLike,
-        R_in: npt.ArrayLike,
-        m: int,
-        fresh: bool = False,
+        self, sensor: Sensor, stats: _SensorStats, t_s: float, z: FloatArray, R: FloatArray
     ) -> Outcome:
-        # Copies: the history keeps z and R, and the caller may reuse its arrays.
-        z = np.asarray(z_in, dtype=np.float64) if fresh else np.array(z_in, dtype=np.float64)
-        R = np.array(R_in, dtype=np.float64)
-        stats = self._stats[sensor]
-        # One finiteness test for all of it: a NaN or inf anywhere makes the sum non-finite.
-        if z.shape != (m,) or R.shape != (m, m) or not math.isfinite(t_s + float(z.sum()) + float(R.sum())):
+        m = N_POSITION_MEASUREMENT if sensor is Sensor.POSITION else N_ATTITUDE_MEASUREMENT
+        # One finiteness test for all of it: a NaN or inf anywhere makes the sum non-finite (Python's sum
+        # of the few elements is cheaper than numpy's reduction).
+        if (
+            z.shape != (m,)
+            or R.shape != (m, m)
+            or not math.isfinite(t_s + sum(z.tolist()) + sum(R.ravel().tolist()))
+        ):
             self.non_finite_measurements += 1
             self.last_nis = math.nan
             return Outcome.REJECTED_NON_FINITE
@@ -433,7 +457,8 @@ class ExtendedKalmanFilter:
             accepted, nis = self._replay_from(t_s, meas)
         else:
             if t_s > self._t + TIME_EPS_S:
-                self.predict(t_s)
+                # No node of its own: the measurement's node at the same time is the rewind point.
+                self._propagate(t_s)
             accepted, nis = self._apply(meas)
             self._nodes.append(_Node(self._t, self._x, self._P, meas, accepted))
             self._prune()
@@ -442,7 +467,8 @@ class ExtendedKalmanFilter:
         if accepted:
             stats.accepted += 1
             stats.consecutive_rejections = 0
-            stats.last_accepted_t_s = max(stats.last_accepted_t_s, t_s)
+            if t_s > stats.last_accepted_t_s:
+                stats.last_accepted_t_s = t_s
             return Outcome.ACCEPTED
         stats.rejected += 1
         stats.consecutive_rejections += 1
@@ -452,13 +478,14 @@ class ExtendedKalmanFilter:
         """Gate and fuse ``meas`` into x, P (the filter is at meas.t_s); return (accepted, NIS)."""
         x, P = self._x, self._P
         if meas.sensor is Sensor.POSITION:
-            H = self._H_position
+            H, gate = self._H_position, self._position.gate
             y = meas.z - x[POS]
+            K, nis = gain_and_nis_direct(P, POS, meas.R, y)
         else:
-            hx, H = attitude_model(x)
-            y = attitude_residual(meas.z, hx)
-        K, nis = gain_and_nis(P, H, meas.R, y)
-        if not (nis <= self._gates[meas.sensor]):  # also refuses a NaN NIS (singular S)
+            y, H = attitude_innovation(meas.z, x)
+            gate = self._attitude.gate
+            K, nis = gain_and_nis(P, H, meas.R, y)
+        if not (nis <= gate):  # also refuses a NaN NIS (singular S)
             return False, nis
         x, P = joseph_update(x, P, y, K, H, meas.R)
         x[YAW_STATE] = wrap(float(x[YAW_STATE]))
@@ -474,8 +501,10 @@ class ExtendedKalmanFilter:
         """
         self.replays += 1
         nodes = self._nodes
-        times = [nd.t_s for nd in nodes]
-        j = max(bisect.bisect_right(times, t_s + TIME_EPS_S) - 1, 0)
+        # The last node at or before t_s (or the oldest): late data is recent, so search from the end.
+        j, limit = len(nodes) - 1, t_s + TIME_EPS_S
+        while j > 0 and nodes[j].t_s > limit:
+            j -= 1
         later = nodes[j + 1 :]
         del nodes[j + 1 :]
         start = nodes[j]
@@ -483,18 +512,16 @@ class ExtendedKalmanFilter:
         accepted, nis = True, math.nan
         if meas is not None:
             if meas.t_s > self._t + TIME_EPS_S:
-                self._propagate(meas.t_s)
-                nodes.append(_Node(self._t, self._x, self._P, None))
+                self._propagate(meas.t_s)  # no node of its own, as on time
             accepted, nis = self._apply(meas)
             nodes.append(_Node(self._t, self._x, self._P, meas, accepted))
-        for node in later:
+        for node in later:  # re-propagated and re-applied in place
             if node.t_s > self._t + TIME_EPS_S:
                 self._propagate(node.t_s)
             if node.measurement is not None:
-                ok, _ = self._apply(node.measurement)
-                nodes.append(_Node(self._t, self._x, self._P, node.measurement, ok))
-            else:
-                nodes.append(_Node(self._t, self._x, self._P, None))
+                node.accepted, _ = self._apply(node.measurement)
+            node.t_s, node.x, node.P = self._t, self._x, self._P
+            nodes.append(node)
         self._prune()
         return accepted, nis
 

@@ -17,11 +17,13 @@ Discretisation (the filter's ``x_{k+1} = F_d(x_k, u_k)``, input held over the st
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.linalg import expm
 
 from companion.dynamics import PlantParams, attitude_transition, plant_derivative
 from companion.state import EUL, EUL_RATE, N_STATE, POS, U_THRUST, VEL, YAW
@@ -38,6 +40,8 @@ Z_EULER = slice(0, 3)
 Z_BODY_RATES = slice(3, 6)
 N_ATTITUDE_MEASUREMENT = 6
 N_POSITION_MEASUREMENT = 3
+#: The state columns the attitude measurement depends on (euler angles and their rates): H is zero elsewhere.
+ATTITUDE_COLUMNS = slice(EUL.start, EUL_RATE.stop)
 
 _TWO_PI = 2.0 * math.pi
 
@@ -117,6 +121,11 @@ class StepCoefficients:
     attitude: tuple[tuple[float, float, float, float, float, float], ...]
     #: F with its state-independent entries filled (position/velocity rows vs attitude left zero), (n, n).
     F_template: FloatArray
+    #: Crank-Nicolson on the drag over h: v1 = v0 * velocity_decay + h_times_c * (acceleration).
+    velocity_decay: float = 1.0
+    h_times_c: float = 0.0
+    inverse_mass_per_kg: float = 1.0
+    gravity_m_s2: float = 0.0
 
 
 def step_coefficients(model: PlantParams, h_s: float, n: int) -> StepCoefficients:
@@ -139,10 +148,18 @@ def step_coefficients(model: PlantParams, h_s: float, n: int) -> StepCoefficient
             F[p, w] = 0.5 * h_s * h_s * c
             F[v, w] = h_s * c
             F[w, w] = 1.0
-    return StepCoefficients(h_s=h_s, attitude=coeffs, F_template=F)
+    F.setflags(write=False)
+    return StepCoefficients(
+        h_s=h_s,
+        attitude=coeffs,
+        F_template=F,
+        velocity_decay=dvv,
+        h_times_c=h_s * c,
+        inverse_mass_per_kg=1.0 / model.mass_kg,
+        gravity_m_s2=model.gravity_m_s2,
+    )
 
 
-_ATTITUDE_COLUMNS = slice(EUL.start, EUL_RATE.stop)
 #: Flat indices of F's position and velocity rows against the attitude columns, per state size.
 _VA_INDEX = {
     n: np.array([r * n + c for r in range(POS.start, VEL.stop) for c in range(EUL.start, EUL_RATE.stop)])
@@ -151,12 +168,19 @@ _VA_INDEX = {
 
 
 def transition(
-    x: FloatArray, u: FloatArray, model: PlantParams, coefficients: StepCoefficients
+    x: FloatArray,
+    u: FloatArray,
+    model: PlantParams,
+    coefficients: StepCoefficients,
+    *,
+    wrap_yaw: bool = False,
 ) -> tuple[FloatArray, FloatArray]:
     """Return (x after a step of ``coefficients.h_s`` with u held, F = its Jacobian in x), (n,), (n, n).
 
     eq. 2 exactly; eq. 1 by trapezoids on thrust, Crank-Nicolson on drag (see the module docstring).
     The yaw reference is taken the short way round from the current yaw, as in eq. 2's wrapped error.
+    ``model`` must be the one ``coefficients`` were made for (step_coefficients). ``wrap_yaw`` wraps the
+    new yaw into [-pi, pi) (F is unchanged: the wrap has slope 1).
     """
     n = x.shape[0]
     xs = x.tolist()
@@ -164,26 +188,60 @@ def transition(
     wx, wy, wz = xs[N_STATE:] if n == N_STATE_DISTURBANCE else (0.0, 0.0, 0.0)
     u1, r_ref, p_ref, y_ref = u.tolist()
     y_ref = y0 + wrap(y_ref - y0)  # d(y_ref)/d(yaw) = 0 away from the branch cut
-    h = coefficients.h_s
-    a11r, a12r, a21r, a22r, g1r, g2r = coefficients.attitude[0]
-    a11p, a12p, a21p, a22p, g1p, g2p = coefficients.attitude[1]
-    a11y, a12y, a21y, a22y, g1y, g2y = coefficients.attitude[2]
+    c = coefficients
+    a11r, a12r, a21r, a22r, g1r, g2r = c.attitude[0]
+    a11p, a12p, a21p, a22p, g1p, g2p = c.attitude[1]
+    a11y, a12y, a21y, a22y, g1y, g2y = c.attitude[2]
     r1 = a11r * r0 + a12r * rd0 + g1r * r_ref
     p1 = a11p * p0 + a12p * pd0 + g1p * p_ref
     y1 = a11y * y0 + a12y * yd0 + g1y * y_ref
 
-    m = model.mass_kg
-    fm = u1 / m
-    (t0x, t0y, t0z), J0 = thrust_axis_and_jacobian(r0, p0, y0)
-    (t1x, t1y, t1z), J1 = thrust_axis_and_jacobian(r1, p1, y1)
-    k = 0.5 * model.drag_n_per_m_s / m * h
-    c = 1.0 / (1.0 + k)
-    dvv = (1.0 - k) * c
-    hc = h * c
-    hh = 0.5 * h
-    nvx = vx * dvv + hc * (0.5 * fm * (t0x + t1x) + wx)
-    nvy = vy * dvv + hc * (0.5 * fm * (t0y + t1y) + wy)
-    nvz = vz * dvv + hc * (0.5 * fm * (t0z + t1z) - model.gravity_m_s2 + wz)
+    # eq. 1's thrust axis R e3 at both ends of the step and its Jacobian J in (roll, pitch, yaw), written
+    # out (thrust_axis_and_jacobian's formulas; d/dyaw of the x, y components is -t_y, t_x).
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r0),
+        math.sin(r0),
+        math.cos(p0),
+        math.sin(p0),
+        math.cos(y0),
+        math.sin(y0),
+    )
+    crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
+    t0x, t0y, t0z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp
+    j00, j01, j10, j11, j20, j21 = (
+        sy * cr - cy * srsp,
+        cy * crcp,
+        -cy * cr - sy * srsp,
+        sy * crcp,
+        -sr * cp,
+        -crsp,
+    )
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r1),
+        math.sin(r1),
+        math.cos(p1),
+        math.sin(p1),
+        math.cos(y1),
+        math.sin(y1),
+    )
+    crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
+    t1x, t1y, t1z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp
+    k00, k01, k10, k11, k20, k21 = (
+        sy * cr - cy * srsp,
+        cy * crcp,
+        -cy * cr - sy * srsp,
+        sy * crcp,
+        -sr * cp,
+        -crsp,
+    )
+
+    fm = u1 * c.inverse_mass_per_kg
+    dvv, hc = c.velocity_decay, c.h_times_c
+    hh = 0.5 * c.h_s
+    fm2 = 0.5 * fm
+    nvx = vx * dvv + hc * (fm2 * (t0x + t1x) + wx)
+    nvy = vy * dvv + hc * (fm2 * (t0y + t1y) + wy)
+    nvz = vz * dvv + hc * (fm2 * (t0z + t1z) - c.gravity_m_s2 + wz)
     out = [
         px + hh * (vx + nvx),
         py + hh * (vy + nvy),
@@ -193,7 +251,7 @@ def transition(
         nvz,
         r1,
         p1,
-        y1,
+        wrap(y1) if wrap_yaw else y1,
         a21r * r0 + a22r * rd0 + g2r * r_ref,
         a21p * p0 + a22p * pd0 + g2p * p_ref,
         a21y * y0 + a22y * yd0 + g2y * y_ref,
@@ -203,18 +261,17 @@ def transition(
 
     # dv1/d(euler0, rates0) = (h/2)(u1/m) c [J(eta0) + J(eta1) Phi11, J(eta1) Phi12]: thrust at both ends,
     # the end attitude through eq. 2's transition; the position rows are h/2 times these.
-    g = 0.5 * hc * fm
-    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J0
-    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = J1
+    g = hc * fm2
     ga, gb, gc = g * a11r, g * a11p, g * a11y
     gd, ge, gf = g * a12r, g * a12p, g * a12y
+    # J[0][2] = -t_y, J[1][2] = t_x, J[2][2] = 0
     dv = [
-        g * j00 + ga * k00, g * j01 + gb * k01, g * j02 + gc * k02, gd * k00, ge * k01, gf * k02,
-        g * j10 + ga * k10, g * j11 + gb * k11, g * j12 + gc * k12, gd * k10, ge * k11, gf * k12,
-        g * j20 + ga * k20, g * j21 + gb * k21, g * j22 + gc * k22, gd * k20, ge * k21, gf * k22,
+        g * j00 + ga * k00, g * j01 + gb * k01, -(g * t0y + gc * t1y), gd * k00, ge * k01, -gf * t1y,
+        g * j10 + ga * k10, g * j11 + gb * k11, g * t0x + gc * t1x, gd * k10, ge * k11, gf * t1x,
+        g * j20 + ga * k20, g * j21 + gb * k21, 0.0, gd * k20, ge * k21, 0.0,
     ]  # fmt: skip
-    F = coefficients.F_template.copy()
-    F.flat[_VA_INDEX[n]] = [hh * v for v in dv] + dv  # rows POS then VEL, columns EUL..EUL_RATE
+    F = c.F_template.copy()
+    F.put(_VA_INDEX[n], [hh * v for v in dv] + dv)  # rows POS then VEL, columns EUL..EUL_RATE
     return np.array(out), F
 
 
@@ -230,13 +287,27 @@ class ProcessNoise:
     disturbance_psd: float = 0.0
 
 
-def process_noise_covariance(noise: ProcessNoise, h_s: float, n: int) -> FloatArray:
-    """Return the discrete Q of one step h_s for integrator chains driven by the white noises, shape (n, n).
+def process_noise_covariance(
+    noise: ProcessNoise, h_s: float, n: int, model: PlantParams | None = None
+) -> FloatArray:
+    """Return the discrete Q of one step h_s driven by the white noises, shape (n, n).
 
-    p <- v <- (accel noise + w <- w noise) and euler <- rate <- (euler-accel noise): the closed forms of
-    ``int_0^h e^{A s} G q G^T e^{A^T s} ds`` for the chains; the small couplings through drag, thrust and
-    eq. 2's feedback are left to F (they are O(h) smaller and F carries them into P over the next steps).
+    With ``model``: the exact ``int_0^h e^{A s} G Qc G^T e^{A^T s} ds`` (Van Loan's matrix exponential) for
+    the model's linear part A — p <- v with drag, v <- w, and eq. 2's attitude loop per axis (euler <- rate
+    with its -1/T^2 and -2d/T feedback). This is what the filter uses: eq. 2's damping takes ~4 % (paper
+    attitude, 10 ms) off the rate noise that has entered by the end of a step, and leaving it out made the
+    filter overstate its attitude-rate variance and the attitude NIS come out low (5.94 for 6). The one
+    coupling left out is the state-dependent thrust term (euler noise reaching the velocity within the step):
+    O(g h^2) relative to what F carries, a correlation of ~1e-3 at 10 ms.
+
+    Without ``model``: the closed forms for the bare integrator chains p <- v <- (accel noise + w <- w noise)
+    and euler <- rate <- (euler-accel noise), no feedback inside the step.
     """
+    if model is not None:
+        # Cached per step length, taken to the picosecond: t = k dt arithmetic gives steps that differ in
+        # the last bits (0.01 s +- a few ulps), the same step for the noise; and scipy's expm can cost
+        # milliseconds when BLAS threads wait for a busy core.
+        return _van_loan_q(noise, round(h_s, 12), n, model).copy()
     h, h2, h3 = h_s, h_s**2, h_s**3
     Q = np.zeros((n, n))
     qa, qe = noise.acceleration_psd, noise.euler_acceleration_psd
@@ -258,6 +329,52 @@ def process_noise_covariance(noise: ProcessNoise, h_s: float, n: int) -> FloatAr
             Q[v, w] = Q[w, v] = qw * h2 / 2.0
             Q[w, w] = qw * h
     return Q
+
+
+def linear_process_matrix(model: PlantParams, n: int) -> FloatArray:
+    """Return the state-independent part of A = d(process_derivative)/dX (thrust term left out), (n, n)."""
+    A = np.zeros((n, n))
+    kd = model.drag_n_per_m_s / model.mass_kg
+    att = model.attitude
+    for i in range(3):
+        p, v, e, r = POS.start + i, VEL.start + i, EUL.start + i, EUL_RATE.start + i
+        T, d = att.time_constant_s[i], att.damping[i]
+        A[p, v] = 1.0
+        A[v, v] = -kd
+        A[e, r] = 1.0
+        A[r, e] = -1.0 / (T * T)
+        A[r, r] = -2.0 * d / T
+        if n == N_STATE_DISTURBANCE:
+            A[v, DIST.start + i] = 1.0
+    return A
+
+
+@functools.lru_cache(maxsize=64)
+def _van_loan_q(noise: ProcessNoise, h_s: float, n: int, model: PlantParams) -> FloatArray:
+    """Return the exact discrete noise of the model's linear part over h_s (read-only, cached)."""
+    Qc = np.zeros((n, n))
+    Qc[VEL, VEL] = noise.acceleration_psd * np.eye(3)
+    Qc[EUL_RATE, EUL_RATE] = noise.euler_acceleration_psd * np.eye(3)
+    if n == N_STATE_DISTURBANCE:
+        Qc[DIST, DIST] = noise.disturbance_psd * np.eye(3)
+    Q = van_loan_discrete_noise(linear_process_matrix(model, n), Qc, h_s)
+    Q.setflags(write=False)
+    return Q
+
+
+def van_loan_discrete_noise(A: FloatArray, Qc: FloatArray, h_s: float) -> FloatArray:
+    """Return int_0^h e^{A s} Qc e^{A^T s} ds for dx = A x dt + dW, E[dW dW^T] = Qc dt (Van Loan, 1978).
+
+    expm([[-A, Qc], [0, A^T]] h) = [[., Phi^-1 Q], [0, Phi^T]], so Q = Phi (Phi^-1 Q); exactly symmetric.
+    """
+    m = A.shape[0]
+    C = np.zeros((2 * m, 2 * m))
+    C[:m, :m] = -A
+    C[:m, m:] = Qc
+    C[m:, m:] = A.T
+    E = expm(C * h_s)
+    Q: FloatArray = E[m:, m:].T @ E[:m, m:]
+    return 0.5 * (Q + Q.T)
 
 
 # --- measurement models ------------------------------------------------------------------------------
@@ -308,7 +425,7 @@ def attitude_model(x: FloatArray) -> tuple[FloatArray, FloatArray]:
     hx = np.array([r, p, y, rd - sp * yd, cr * pd + sr * cp * yd, -sr * pd + cr * cp * yd])
     H = _ATTITUDE_H_TEMPLATE[n].copy()
     # Body-rate rows: d(M(euler) euler')/d(euler) (yaw does not enter), and M itself for the rates.
-    H[Z_BODY_RATES, _ATTITUDE_COLUMNS] = (
+    H[Z_BODY_RATES, ATTITUDE_COLUMNS] = (
         (0.0, -cp * yd, 0.0, 1.0, 0.0, -sp),
         (-sr * pd + cr * cp * yd, -sr * sp * yd, 0.0, 0.0, cr, sr * cp),
         (-cr * pd - sr * cp * yd, -cr * sp * yd, 0.0, 0.0, -sr, cr * cp),
@@ -324,6 +441,34 @@ def _attitude_h_template(n: int) -> FloatArray:
 
 
 _ATTITUDE_H_TEMPLATE = {n: _attitude_h_template(n) for n in (N_STATE, N_STATE_DISTURBANCE)}
+
+
+def attitude_innovation(z: FloatArray, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Return (y = z - h(x) with the angles wrapped (6,), H (6, n)): attitude_model and attitude_residual.
+
+    The same numbers in one pass over the trigonometry (the filter's per-sample path).
+    """
+    r, p, y, rd, pd, yd = x[6:12].tolist()
+    z0, z1, z2, z3, z4, z5 = z.tolist()
+    cr, sr = math.cos(r), math.sin(r)
+    cp, sp = math.cos(p), math.sin(p)
+    innovation = np.array(
+        [
+            wrap(z0 - r),
+            wrap(z1 - p),
+            wrap(z2 - y),
+            z3 - (rd - sp * yd),
+            z4 - (cr * pd + sr * cp * yd),
+            z5 - (-sr * pd + cr * cp * yd),
+        ]
+    )
+    H = _ATTITUDE_H_TEMPLATE[x.shape[0]].copy()
+    H[Z_BODY_RATES, ATTITUDE_COLUMNS] = (
+        (0.0, -cp * yd, 0.0, 1.0, 0.0, -sp),
+        (-sr * pd + cr * cp * yd, -sr * sp * yd, 0.0, 0.0, cr, sr * cp),
+        (-cr * pd - sr * cp * yd, -cr * sp * yd, 0.0, 0.0, -sr, cr * cp),
+    )
+    return innovation, H
 
 
 def attitude_residual(z: FloatArray, hx: FloatArray) -> FloatArray:

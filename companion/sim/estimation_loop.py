@@ -26,7 +26,7 @@ from companion.frames import wrap_angle
 from companion.messages import AttitudeSample, PositionFix
 from companion.sim.scenarios import Scenario
 from companion.sim.sensors import SensorSuite
-from companion.state import EUL, N_STATE, YAW, VehicleState
+from companion.state import EUL, EUL_RATE, N_STATE, POS, VEL, YAW, VehicleState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -49,6 +49,10 @@ class EstimationRecord:
     health: EstimatorHealth
     camera_dropped: int
     camera_outliers: int
+
+
+def _validity_time(message: PositionFix | AttitudeSample) -> float:
+    return message.t_s
 
 
 class SimulatedEstimation:
@@ -75,6 +79,8 @@ class SimulatedEstimation:
         self.ekf = ExtendedKalmanFilter(settings, 0.0, x0, P0, u0)
         self.R_attitude = attitude_measurement_covariance(config)
         self.record_nees = record_nees
+        #: The 12-element vector of the last estimate (eq. 10 layout).
+        self.last_vector = x0[:N_STATE].copy()
         self._k = 0
         self._t = np.zeros(n_ticks)
         self._nees = np.full(n_ticks, math.nan)
@@ -87,26 +93,36 @@ class SimulatedEstimation:
         """Let the sensors sample the truth at t_s (a physics step)."""
         self.sensors.sample(t_s, x_true)
 
-    def estimate(self, t_s: float, x_true: FloatArray, w_true: FloatArray) -> VehicleState:
-        """Return the estimate at the control tick t_s after fusing everything that has arrived."""
+    def estimate(self, t_s: float, x_true: FloatArray, w_true: FloatArray | None = None) -> VehicleState:
+        """Return the estimate at the control tick t_s after fusing everything that has arrived.
+
+        ``w_true`` (the true external acceleration, m/s^2) is needed when NEES is recorded. The estimate's
+        12-element vector is left in ``last_vector``.
+        """
         ekf = self.ekf
         arrived = self.sensors.arrived(t_s)
-        arrived.sort(key=lambda m: m.t_s)
+        if len(arrived) > 1:
+            arrived.sort(key=_validity_time)
         for message in arrived:
             if isinstance(message, AttitudeSample):
                 ekf.update_attitude(message.t_s, message.euler_rad, message.body_rates_rad_s, self.R_attitude)
                 self._attitude_nis.append(ekf.last_nis)
-            elif isinstance(message, PositionFix):
+            else:
                 ekf.update_position(message.t_s, message.position_m, message.covariance_m2)
                 self._position_nis.append(ekf.last_nis)
         ekf.predict(t_s)
+        x = ekf.x  # one copy; the state's vectors are views on it
+        disturbance = x[DIST] if ekf.n > N_STATE else np.zeros(3)
+        state = VehicleState(t_s, x[POS], x[VEL], x[EUL], x[EUL_RATE], disturbance)
+        self.last_vector = x[:N_STATE]
         k = self._k
         if k < len(self._t):
-            x = ekf.x
             self._t[k] = t_s
             self._pos_err[k] = math.dist(x[:3].tolist(), x_true[:3].tolist())
             self._pos_sigma[k] = ekf.position_sigma_m()
             if self.record_nees:
+                if w_true is None:
+                    raise ValueError("recording NEES needs the true disturbance w_true")
                 e = x.copy()
                 e[:N_STATE] -= x_true
                 if ekf.n > N_STATE:
@@ -114,7 +130,7 @@ class SimulatedEstimation:
                 e[EUL.start + YAW] = float(wrap_angle(e[EUL.start + YAW]))
                 self._nees[k] = float(e @ np.linalg.solve(ekf.P, e))
             self._k += 1
-        return ekf.state()
+        return state
 
     def command_sent(self, t_s: float, u: FloatArray) -> None:
         """Record the input U (u1 in N as the filter believes it, angles in rad) issued at t_s."""

@@ -19,7 +19,8 @@ import numpy.typing as npt
 
 from companion.config import Config, command_limits, hover_thrust_estimator, load_config, thrust_map
 from companion.control import ControlLaw, FullOrderLaw, PaperLaw
-from companion.dynamics import CommandDelay, WindField, hover_state, plant_derivative, plant_step
+from companion.dynamics import CommandDelay, PlantParams, WindField, hover_state, plant_step
+from companion.estimation import N_STATE_DISTURBANCE, ProcessNoise, process_noise_covariance
 from companion.metrics import (
     PHASE_CODES,
     FlightMetrics,
@@ -29,7 +30,7 @@ from companion.metrics import (
 )
 from companion.sim.estimation_loop import EstimationRecord, SimulatedEstimation
 from companion.sim.scenarios import Scenario, StepSpec
-from companion.state import EUL, EUL_RATE, POS, VEL, VehicleState
+from companion.state import EUL, N_STATE, POS, VEL, VehicleState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -45,6 +46,23 @@ def _with_offset(wind: WindField, offset_m_s2: FloatArray) -> WindField:
         return out
 
     return shifted
+
+
+def _covariance_factor(Q: FloatArray) -> FloatArray:
+    """Return L with L L^T = Q for a symmetric positive semi-definite Q (zero rows allowed)."""
+    w, V = np.linalg.eigh(Q)
+    L: FloatArray = V * np.sqrt(np.clip(w, 0.0, None))
+    return L
+
+
+def _vertical_acceleration(
+    t_s: float, x: FloatArray, u: FloatArray, plant: PlantParams, wind: WindField
+) -> float:
+    """Return the true vertical acceleration, m/s^2: plant_derivative(...)[5], the same expression."""
+    f = float(u[0]) / plant.mass_kg
+    kd = plant.drag_n_per_m_s / plant.mass_kg
+    w_z = float(wind(t_s)[2])
+    return math.cos(x[6]) * math.cos(x[7]) * f - plant.gravity_m_s2 - kd * float(x[5]) + w_z
 
 
 def build_law(config: Config) -> ControlLaw:
@@ -125,19 +143,26 @@ def run_lockstep(
         )
     pn = scenario.process_noise
     truth_rng = np.random.default_rng([seed, 2])
-    truth_noise = (
-        pn.acceleration_m_s2_per_rt_hz * math.sqrt(h),
-        pn.euler_acceleration_rad_s2_per_rt_hz * math.sqrt(h),
-        pn.disturbance_m_s2_per_rt_s * math.sqrt(h),
+    truth_psd = ProcessNoise(
+        acceleration_psd=pn.acceleration_m_s2_per_rt_hz**2,
+        euler_acceleration_psd=pn.euler_acceleration_rad_s2_per_rt_hz**2,
+        disturbance_psd=pn.disturbance_m_s2_per_rt_s**2,
     )
-    noisy_truth_dynamics = any(truth_noise)
+    noisy_truth_dynamics = any(vars(truth_psd).values())
+    if noisy_truth_dynamics:
+        # Each physics step gets the exact discrete noise of the truth's linear part (the Van Loan integral
+        # the filter's Q is), so white noise enters through the step, not as a kick at its end.
+        truth_noise_factor = _covariance_factor(
+            process_noise_covariance(truth_psd, h, N_STATE_DISTURBANCE, plant)
+        )
     w_walk = np.zeros(3)  # the random-walk part of the external acceleration (process_noise)
     hte_every = max(1, round(config.control.rate_hz / scenario.sensors.attitude.rate_hz))
 
-    cols = {
-        name: np.full((n, 3), np.nan)
-        for name in ("ref_p", "ref_v", "true_p", "true_v", "true_e", "est_p", "est_v", "est_e", "cmd_e")
-    }
+    # Whole rows per tick (one store each, not one per 3-vector); split into the record's columns at the end.
+    true_rows = np.full((n, 12), np.nan)
+    est_rows = np.full((n, 12), np.nan)
+    ref_rows = np.full((n, 6), np.nan)
+    cmd_e_rows = np.full((n, 3), np.nan)
     t_col = np.zeros(n)
     phase_col = np.zeros(n, dtype=np.int8)
     thrust_col = np.zeros(n)
@@ -145,6 +170,7 @@ def run_lockstep(
     hover_col = np.zeros(n)
     diverged_at: float | None = None
 
+    tmap = thrust_map(config, hover_est.hover_thrust)
     wall0 = time.perf_counter()
     rows = n
     for k in range(n):
@@ -152,14 +178,15 @@ def run_lockstep(
         ref_now = trajectory.sample(t)
         if estimation is not None:
             estimation.sense(t, x)
-            state = estimation.estimate(t, x, wind(t) + w_walk)
-            x_seen = state.vector()
+            state = estimation.estimate(t, x, wind(t) + w_walk if record_nees else None)
+            x_seen = estimation.last_vector
         else:
             x_seen = x + sig * rng.standard_normal(12)
             state = VehicleState.from_vector(t, x_seen)
         ref_ahead = trajectory.sample(t + law.lookahead_s) if law.lookahead_s > 0.0 else ref_now
         cmd = law.command(state, ref_ahead)
-        tmap = thrust_map(config, hover_est.hover_thrust)
+        if tmap.hover_thrust != hover_est.hover_thrust:  # rebuilt only when the estimate moved
+            tmap = thrust_map(config, hover_est.hover_thrust)
         thrust_norm = tmap.normalise(cmd.thrust_n)
         u_true = np.array([true_thrust.newtons(thrust_norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad])
         delay.push(t, u_true)
@@ -169,20 +196,16 @@ def run_lockstep(
 
         t_col[k] = t
         phase_col[k] = PHASE_CODES[ref_now.phase]
-        cols["ref_p"][k] = ref_now.position_m
-        cols["ref_v"][k] = ref_now.velocity_m_s
-        cols["true_p"][k] = x[POS]
-        cols["true_v"][k] = x[VEL]
-        cols["true_e"][k] = x[EUL]
-        cols["est_p"][k] = x_seen[POS]
-        cols["est_v"][k] = x_seen[VEL]
-        cols["est_e"][k] = x_seen[EUL]
-        cols["cmd_e"][k] = (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad)
+        ref_rows[k, :3] = ref_now.position_m
+        ref_rows[k, 3:] = ref_now.velocity_m_s
+        true_rows[k] = x
+        est_rows[k] = x_seen
+        cmd_e_rows[k] = (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad)
         thrust_col[k] = cmd.thrust_n
         thrust_norm_col[k] = thrust_norm
         hover_col[k] = hover_est.hover_thrust
 
-        err = float(np.linalg.norm(x[POS] - ref_now.position_m))
+        err = math.dist(x[:3].tolist(), ref_now.position_m.tolist())
         if not math.isfinite(err) or err > DIVERGENCE_M:
             diverged_at = t
             rows = k + 1
@@ -199,29 +222,32 @@ def run_lockstep(
             x = plant_step(ts, x, u, h, plant, wind_now)
             if noisy_truth_dynamics:
                 # White noise on the accelerations, integrated over the step: the W of eq. 10.
-                x[VEL] += truth_noise[0] * truth_rng.standard_normal(3)
-                x[EUL_RATE] += truth_noise[1] * truth_rng.standard_normal(3)
-                w_walk = w_walk + truth_noise[2] * truth_rng.standard_normal(3)
+                kick = truth_noise_factor @ truth_rng.standard_normal(N_STATE_DISTURBANCE)
+                x += kick[:N_STATE]
+                w_walk = w_walk + kick[N_STATE:]
 
         if hte_on and k % hte_every == 0:
             u = delay.applied(t + dt)
-            az = plant_derivative(t + dt, x, u, plant, wind)[5] + accel_sigma * rng.standard_normal()
+            az = _vertical_acceleration(t + dt, x, u, plant, wind) + accel_sigma * rng.standard_normal()
             tilt_cos = math.cos(x_seen[EUL][0]) * math.cos(x_seen[EUL][1])
             hover_est = hte.update(hover_est, dt * hte_every, az, thrust_norm, tilt_cos)
     wall = time.perf_counter() - wall0
 
+    def column(rows_: FloatArray, cut: slice) -> FloatArray:
+        return np.ascontiguousarray(rows_[:rows, cut])
+
     record = FlightRecord(
         t_s=t_col[:rows],
         phase=phase_col[:rows],
-        ref_position_m=cols["ref_p"][:rows],
-        ref_velocity_m_s=cols["ref_v"][:rows],
-        true_position_m=cols["true_p"][:rows],
-        true_velocity_m_s=cols["true_v"][:rows],
-        true_euler_rad=cols["true_e"][:rows],
-        est_position_m=cols["est_p"][:rows],
-        est_velocity_m_s=cols["est_v"][:rows],
-        est_euler_rad=cols["est_e"][:rows],
-        cmd_euler_rad=cols["cmd_e"][:rows],
+        ref_position_m=column(ref_rows, POS),
+        ref_velocity_m_s=column(ref_rows, VEL),
+        true_position_m=column(true_rows, POS),
+        true_velocity_m_s=column(true_rows, VEL),
+        true_euler_rad=column(true_rows, EUL),
+        est_position_m=column(est_rows, POS),
+        est_velocity_m_s=column(est_rows, VEL),
+        est_euler_rad=column(est_rows, EUL),
+        cmd_euler_rad=cmd_e_rows[:rows],
         cmd_thrust_n=thrust_col[:rows],
         cmd_thrust_normalised=thrust_norm_col[:rows],
         hover_thrust=hover_col[:rows],

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -25,13 +24,6 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Samples due within this of a physics step are taken on it, s (float round-off of k h).
 _EPS_S = 1e-9
-
-
-@dataclass(order=True)
-class _Pending:
-    arrival_s: float
-    seq: int
-    message: PositionFix | AttitudeSample = field(compare=False)
 
 
 class CameraSensor:
@@ -118,7 +110,9 @@ class SensorSuite:
     ) -> None:
         self.camera = CameraSensor(camera, rng)
         self.attitude = AttitudeSensor(attitude, rng)
-        self._in_flight: list[_Pending] = []
+        # (arrival time, sequence number, message): plain tuples compare in C; the sequence number breaks ties
+        # in sampling order and keeps the messages themselves out of the comparison.
+        self._in_flight: list[tuple[float, int, PositionFix | AttitudeSample]] = []
         self._seq = 0
 
     def sample(self, t_s: float, x_true: FloatArray) -> None:
@@ -130,11 +124,12 @@ class SensorSuite:
             due += self.attitude.sample(t_s, x_true)
         for arrival, message in due:
             self._seq += 1
-            heapq.heappush(self._in_flight, _Pending(arrival, self._seq, message))
+            heapq.heappush(self._in_flight, (arrival, self._seq, message))
 
     def arrived(self, t_s: float) -> list[PositionFix | AttitudeSample]:
         """Return the messages that have arrived by t_s, in arrival order."""
         out: list[PositionFix | AttitudeSample] = []
-        while self._in_flight and self._in_flight[0].arrival_s <= t_s + _EPS_S:
-            out.append(heapq.heappop(self._in_flight).message)
+        in_flight = self._in_flight
+        while in_flight and in_flight[0][0] <= t_s + _EPS_S:
+            out.append(heapq.heappop(in_flight)[2])
         return out
