@@ -15,10 +15,12 @@ from bench.timing import median_call_us
 from companion.config import Config, attitude_measurement_covariance, ekf_initial_covariance, ekf_settings
 from companion.estimation import (
     ExtendedKalmanFilter,
+    attitude_innovation,
     attitude_jacobian,
     attitude_measurement,
     attitude_residual,
     gain_and_nis,
+    gain_and_nis_direct,
     joseph_update,
     position_jacobian,
     predict_covariance,
@@ -79,7 +81,10 @@ def run() -> dict[str, float]:
     out["predict_plus_attitude_update_us"] = out["predict_10ms_us"] + out["attitude_update_us"]
     out["predict_plus_position_update_us"] = out["predict_10ms_us"] + out["position_update_us"]
     out["late_fix_50ms_replay_us"] = _median_us(late["position"])
-    out["tick_with_50ms_late_fixes_mean_us"] = statistics.fmean(late["tick"]) / 1000.0
+    # The mean carries the replays (one tick in five); the median is a tick without one.
+    ticks = late["tick"][len(late["tick"]) // 10 :]
+    out["tick_with_50ms_late_fixes_mean_us"] = statistics.fmean(ticks) / 1000.0
+    out["tick_with_50ms_late_fixes_median_us"] = statistics.median(ticks) / 1000.0
     ticks = record_sequence(0.1, seed=0)
     u = ticks[-1].u
     R = attitude_measurement_covariance(Config())
@@ -87,22 +92,23 @@ def run() -> dict[str, float]:
     p_fix = base.x[:3] + 0.005
     R_pos = np.eye(3) * 1e-4
 
-    # What dominates: the kernels alone.
+    # What dominates: the kernels the filter runs, alone.
     model, noise = base.settings.model, base.settings.noise
     x, P = base.x, base.P
     c = step_coefficients(model, 0.01, 15)
     Q = process_noise_covariance(noise, 0.01, 15, model)
     _, F = transition(x, u, model, c)
-    H = attitude_jacobian(x)
-    y = attitude_residual(z_att, attitude_measurement(x))
+    y, H = attitude_innovation(z_att, x)
     K, _ = gain_and_nis(P, H, R, y)
-    out["kernel_transition_x_and_F_us"] = median_call_us(lambda: transition(x, u, model, c))
+    out["kernel_transition_x_and_F_us"] = median_call_us(lambda: transition(x, u, model, c, wrap_yaw=True))
     out["kernel_predict_covariance_us"] = median_call_us(lambda: predict_covariance(P, F, Q))
-    out["kernel_attitude_h_and_H_us"] = median_call_us(
-        lambda: (attitude_jacobian(x), attitude_residual(z_att, attitude_measurement(x)))
-    )
+    out["kernel_attitude_innovation_and_H_us"] = median_call_us(lambda: attitude_innovation(z_att, x))
     out["kernel_gain_and_nis_6_us"] = median_call_us(lambda: gain_and_nis(P, H, R, y))
     out["kernel_joseph_update_6_us"] = median_call_us(lambda: joseph_update(x, P, y, K, H, R))
+    y_pos = p_fix - x[:3]
+    out["kernel_gain_and_nis_direct_3_us"] = median_call_us(
+        lambda: gain_and_nis_direct(P, slice(0, 3), R_pos, y_pos)
+    )
 
     # FilterPy on the same model: predict (our x and F handed in) and the attitude update.
     from filterpy.kalman import ExtendedKalmanFilter as FilterPyEKF
@@ -135,7 +141,7 @@ def run() -> dict[str, float]:
 
     out["filterpy_position_update_us"] = median_call_us(fp_pos)
     kernels = out["kernel_transition_x_and_F_us"] + out["kernel_predict_covariance_us"]
-    kernels += out["kernel_attitude_h_and_H_us"] + out["kernel_gain_and_nis_6_us"]
+    kernels += out["kernel_attitude_innovation_and_H_us"] + out["kernel_gain_and_nis_6_us"]
     kernels += out["kernel_joseph_update_6_us"]
     theirs = out["filterpy_predict_us"] + out["filterpy_attitude_update_us"]
     # One step = predict + 6-D attitude update; the filter object includes its history bookkeeping.

@@ -19,10 +19,15 @@ from companion.estimation import (
     ExtendedKalmanFilter,
     Outcome,
     ProcessNoise,
+    attitude_innovation,
     attitude_jacobian,
     attitude_measurement,
+    attitude_model,
     attitude_residual,
+    gain_and_nis,
+    gain_and_nis_direct,
     gate_threshold,
+    linear_process_matrix,
     position_jacobian,
     process_derivative,
     process_jacobian,
@@ -166,6 +171,83 @@ def test_that_q_is_the_white_noise_integral_of_the_integrator_chains() -> None:
     vals = np.array([expm(A * si) @ Qc @ expm(A * si).T for si in s])
     brute = np.trapezoid(vals, s, axis=0)
     np.testing.assert_allclose(Q, brute, rtol=1e-6, atol=1e-18)
+
+
+@pytest.mark.parametrize(
+    ("model", "h", "n"),
+    [
+        (PlantParams(), 0.01, 15),  # the paper vehicle
+        (
+            PlantParams(mass_kg=1.0, drag_n_per_m_s=1.0, attitude=AttitudeResponse((0.085,) * 3, (0.6,) * 3)),
+            0.01,
+            15,
+        ),
+        (PlantParams(attitude=AttitudeResponse((0.05, 0.17, 0.3), (0.7, 0.35, 1.2))), 0.02, 12),
+    ],
+)
+def test_that_the_model_q_is_the_white_noise_integral_of_the_linear_model(
+    model: PlantParams, h: float, n: int
+) -> None:
+    noise = ProcessNoise(acceleration_psd=0.3, euler_acceleration_psd=0.7, disturbance_psd=0.2)
+    Q = process_noise_covariance(noise, h, n, model)
+    # Independently: Q(t) solves the Lyapunov equation Q' = A Q + Q A^T + Qc, Q(0) = 0 (fine RK4, no expm).
+    A = linear_process_matrix(model, n)
+    Qc = np.diag(([0.0] * 3 + [0.3] * 3 + [0.0] * 3 + [0.7] * 3 + [0.2] * 3)[:n])
+
+    def dq(q: np.ndarray) -> np.ndarray:
+        return A @ q + q @ A.T + Qc
+
+    q, steps = np.zeros((n, n)), 2000
+    dt = h / steps
+    for _ in range(steps):
+        k1 = dq(q)
+        k2 = dq(q + 0.5 * dt * k1)
+        k3 = dq(q + 0.5 * dt * k2)
+        k4 = dq(q + dt * k3)
+        q = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    np.testing.assert_allclose(Q, q, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(q))))
+    assert np.array_equal(Q, Q.T) and np.min(np.linalg.eigvalsh(Q)) > 0.0
+    # eq. 2's damping inside the step: less rate noise than the bare chain's q h (4 % at 10 ms, paper T, d).
+    chain = process_noise_covariance(noise, h, n)
+    assert np.all(np.diag(Q)[9:12] < np.diag(chain)[9:12])
+
+
+def test_that_the_filters_structured_kernels_give_the_dense_numbers() -> None:
+    rng = np.random.default_rng(11)
+    A = rng.standard_normal((15, 15)) * 0.05
+    P = A @ A.T + np.diag(rng.uniform(1e-5, 1e-3, 15))
+    x = rng.uniform(-0.5, 0.5, 15)
+    # The camera fix: H P and H P H^T as slices of P.
+    R_pos, y_pos = np.eye(3) * 1e-4, rng.standard_normal(3) * 0.01
+    K_dense, nis_dense = gain_and_nis(P, position_jacobian(15), R_pos, y_pos)
+    K_direct, nis_direct = gain_and_nis_direct(P, slice(0, 3), R_pos, y_pos)
+    np.testing.assert_allclose(K_direct, K_dense, rtol=1e-12, atol=1e-15)
+    assert nis_direct == pytest.approx(nis_dense, rel=1e-12)
+    # The attitude sample: innovation and H in one pass are attitude_model + attitude_residual.
+    for n in (12, 15):
+        xx = x[:n].copy()
+        z = attitude_measurement(xx) + rng.standard_normal(6) * 0.01
+        if n == 12:  # the yaw residual across the cut: measured just below +pi, estimated just above -pi
+            z[2], xx[8] = math.pi - 0.001, -math.pi + 0.001
+        y, H = attitude_innovation(z, xx)
+        hx, H_model = attitude_model(xx)
+        np.testing.assert_array_equal(H, H_model)
+        np.testing.assert_allclose(y, attitude_residual(z, hx), rtol=0, atol=1e-15)
+        assert abs(y[2]) < 0.01
+
+
+def test_that_wrap_yaw_only_wraps_the_yaw() -> None:
+    model = SETTINGS.model
+    x = np.zeros(15)
+    x[2], x[8], x[11] = 1.0, math.pi - 0.001, 0.5  # turning through +pi
+    c = step_coefficients(model, 0.01, 15)
+    u = np.array([HOVER_U[0], 0.0, 0.0, math.pi - 0.001])
+    plain, F = transition(x, u, model, c)
+    wrapped, F_w = transition(x, u, model, c, wrap_yaw=True)
+    assert plain[8] > math.pi and -math.pi <= wrapped[8] < math.pi
+    assert wrapped[8] == pytest.approx(plain[8] - 2.0 * math.pi, abs=1e-15)
+    np.testing.assert_array_equal(np.delete(wrapped, 8), np.delete(plain, 8))
+    np.testing.assert_array_equal(F_w, F)
 
 
 def test_that_the_gate_carries_the_papers_three_and_a_half_sigma_to_k_dimensions() -> None:

@@ -81,3 +81,15 @@ def test_that_the_filter_is_consistent_over_fifty_monte_carlo_runs_of_the_step()
     assert (
         report.attitude_nis_band[0] * 0.95 <= report.attitude_nis_mean <= report.attitude_nis_band[1] * 1.05
     )
+
+
+@pytest.mark.slow
+def test_that_the_filter_is_consistent_over_fifty_monte_carlo_runs_of_paper_fig4() -> None:
+    # The acceptance run: route A at 0.4 m/s (corners at 0.3 g), controller on the estimate.
+    report = run_consistency("paper-fig4", runs=50)
+    assert report.completed_runs == 50
+    assert report.nees_inside, report
+    assert report.nees_fraction_inside > 0.9
+    # With the exact discrete Q (and the truth drawn with it) the innovations sit inside their bands too.
+    assert report.position_nis_band[0] <= report.position_nis_mean <= report.position_nis_band[1], report
+    assert report.attitude_nis_band[0] <= report.attitude_nis_mean <= report.attitude_nis_band[1], report

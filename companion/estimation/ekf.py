@@ -72,7 +72,8 @@ def predict_covariance(P: FloatArray, F: FloatArray, Q: FloatArray) -> FloatArra
     # Dense on purpose: a 15x15 BLAS product costs ~0.8 us, little more than numpy's per-call overhead, so
     # F's block structure (constant attitude 2x2s, a 6x6 thrust block) only adds calls: F P F^T by blocks
     # measured 11.9 us against 2.1 us dense.
-    M = F @ P @ F.T
+    # ndarray.dot, not @: the same BLAS product without the matmul ufunc's dispatch, half the cost at 15x15.
+    M = F.dot(P).dot(F.T)
     M += Q
     # Round-off makes F P F^T slightly asymmetric; left alone the asymmetry grows and P loses definiteness.
     # (M + M^T) into a new array: an in-place M += M.T would make numpy copy the overlapping operand first.
@@ -86,8 +87,8 @@ def gain_and_nis(P: FloatArray, H: FloatArray, R: FloatArray, y: FloatArray) -> 
 
     NIS is NaN (and K meaningless) when S is not positive definite.
     """
-    HP = H @ P
-    S = HP @ H.T
+    HP = H.dot(P)
+    S = HP.dot(H.T)
     S += R
     return _solve_gain(S, HP, y)
 
@@ -115,7 +116,7 @@ def _solve_gain(S: FloatArray, HP: FloatArray, y: FloatArray) -> tuple[FloatArra
     _, sol, info = dposv(S, rhs, overwrite_a=True, overwrite_b=True)
     if info != 0:
         return np.zeros((n, m)), math.nan
-    nis = float(y @ sol[:, 0])
+    nis = float(y.dot(sol[:, 0]))
     K: FloatArray = sol[:, 1:].T
     return K, nis
 
@@ -124,11 +125,11 @@ def joseph_update(
     x: FloatArray, P: FloatArray, y: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Return the updated (x + K y, (I - K H) P (I - K H)^T + K R K^T), the latter exactly symmetric."""
-    x_new: FloatArray = x + K @ y
-    I_KH = _identity(P.shape[0]) - K @ H
+    x_new: FloatArray = x + K.dot(y)
+    I_KH = _identity(P.shape[0]) - K.dot(H)
     # Joseph form: stays symmetric PSD under round-off and for any gain, unlike (I - K H) P.
-    M = I_KH @ P @ I_KH.T
-    M += K @ R @ K.T
+    M = I_KH.dot(P).dot(I_KH.T)
+    M += K.dot(R).dot(K.T)
     P_new: FloatArray = M + M.T
     P_new *= 0.5
     return x_new, P_new

@@ -448,10 +448,12 @@ def attitude_innovation(z: FloatArray, x: FloatArray) -> tuple[FloatArray, Float
 
     The same numbers in one pass over the trigonometry (the filter's per-sample path).
     """
+    n = x.shape[0]
     r, p, y, rd, pd, yd = x[6:12].tolist()
     z0, z1, z2, z3, z4, z5 = z.tolist()
     cr, sr = math.cos(r), math.sin(r)
     cp, sp = math.cos(p), math.sin(p)
+    srcp, crcp = sr * cp, cr * cp
     innovation = np.array(
         [
             wrap(z0 - r),
@@ -462,13 +464,23 @@ def attitude_innovation(z: FloatArray, x: FloatArray) -> tuple[FloatArray, Float
             z5 - (-sr * pd + cr * cp * yd),
         ]
     )
-    H = _ATTITUDE_H_TEMPLATE[x.shape[0]].copy()
-    H[Z_BODY_RATES, ATTITUDE_COLUMNS] = (
-        (0.0, -cp * yd, 0.0, 1.0, 0.0, -sp),
-        (-sr * pd + cr * cp * yd, -sr * sp * yd, 0.0, 0.0, cr, sr * cp),
-        (-cr * pd - sr * cp * yd, -cr * sp * yd, 0.0, 0.0, -sr, cr * cp),
-    )
+    H = _ATTITUDE_H_TEMPLATE[n].copy()
+    # The body-rate rows on the euler and rate columns (attitude_model's block), by flat index.
+    H.put(
+        _BODY_RATE_H_INDEX[n],
+        (
+            0.0, -cp * yd, 0.0, 1.0, 0.0, -sp,
+            -sr * pd + crcp * yd, -sr * sp * yd, 0.0, 0.0, cr, srcp,
+            -cr * pd - srcp * yd, -cr * sp * yd, 0.0, 0.0, -sr, crcp,
+        ),
+    )  # fmt: skip
     return innovation, H
+
+
+_BODY_RATE_H_INDEX = {
+    n: np.array([r * n + c for r in range(Z_BODY_RATES.start, Z_BODY_RATES.stop) for c in range(6, 12)])
+    for n in (N_STATE, N_STATE_DISTURBANCE)
+}
 
 
 def attitude_residual(z: FloatArray, hx: FloatArray) -> FloatArray:

@@ -222,7 +222,7 @@ def run_lockstep(
             x = plant_step(ts, x, u, h, plant, wind_now)
             if noisy_truth_dynamics:
                 # White noise on the accelerations, integrated over the step: the W of eq. 10.
-                kick = truth_noise_factor @ truth_rng.standard_normal(N_STATE_DISTURBANCE)
+                kick = truth_noise_factor.dot(truth_rng.standard_normal(N_STATE_DISTURBANCE))
                 x += kick[:N_STATE]
                 w_walk = w_walk + kick[N_STATE:]
 

@@ -117,10 +117,14 @@ class SensorSuite:
 
     def sample(self, t_s: float, x_true: FloatArray) -> None:
         """Let every sensor that is due sample the true state at t_s."""
+        camera_due = t_s + _EPS_S >= self.camera.next_s
+        attitude_due = t_s + _EPS_S >= self.attitude.next_s
+        if not (camera_due or attitude_due):  # most physics steps
+            return
         due: list[tuple[float, PositionFix | AttitudeSample]] = []
-        if t_s + _EPS_S >= self.camera.next_s:
+        if camera_due:
             due += self.camera.sample(t_s, x_true)
-        if t_s + _EPS_S >= self.attitude.next_s:
+        if attitude_due:
             due += self.attitude.sample(t_s, x_true)
         for arrival, message in due:
             self._seq += 1
