@@ -294,11 +294,11 @@ def process_noise_covariance(
 
     With ``model``: the exact ``int_0^h e^{A s} G Qc G^T e^{A^T s} ds`` (Van Loan's matrix exponential) for
     the model's linear part A — p <- v with drag, v <- w, and eq. 2's attitude loop per axis (euler <- rate
-    with its -1/T^2 and -2d/T feedback). This is what the filter uses: eq. 2's damping takes ~4 % (paper
-    attitude, 10 ms) off the rate noise that has entered by the end of a step, and leaving it out made the
-    filter overstate its attitude-rate variance and the attitude NIS come out low (5.94 for 6). The one
-    coupling left out is the state-dependent thrust term (euler noise reaching the velocity within the step):
-    O(g h^2) relative to what F carries, a correlation of ~1e-3 at 10 ms.
+    with its -1/T^2 and -2d/T feedback). This is what the filter uses: eq. 2's damping takes 4 % (paper
+    attitude, 10 ms) off the rate noise accumulated by the end of a step; without it the filter overstated
+    its attitude-rate variance and the attitude NIS came out low (5.94 for 6 dof on paper-fig4). Left out:
+    the state-dependent thrust coupling (euler noise reaching the velocity within the step), at hover a
+    velocity-rate noise correlation of 1e-3 at 10 ms (4e-3 at 20 ms); F carries it from the next step on.
 
     Without ``model``: the closed forms for the bare integrator chains p <- v <- (accel noise + w <- w noise)
     and euler <- rate <- (euler-accel noise), no feedback inside the step.
@@ -307,7 +307,14 @@ def process_noise_covariance(
         # Cached per step length, taken to the picosecond: t = k dt arithmetic gives steps that differ in
         # the last bits (0.01 s +- a few ulps), the same step for the noise; and scipy's expm can cost
         # milliseconds when BLAS threads wait for a busy core.
-        return _van_loan_q(noise, round(h_s, 12), n, model).copy()
+        att = model.attitude
+        return _van_loan_q(
+            (noise.acceleration_psd, noise.euler_acceleration_psd, noise.disturbance_psd),
+            model.drag_n_per_m_s / model.mass_kg,
+            tuple(zip(att.time_constant_s, att.damping, strict=True)),
+            round(h_s, 12),
+            n,
+        ).copy()
     h, h2, h3 = h_s, h_s**2, h_s**3
     Q = np.zeros((n, n))
     qa, qe = noise.acceleration_psd, noise.euler_acceleration_psd
@@ -333,12 +340,17 @@ def process_noise_covariance(
 
 def linear_process_matrix(model: PlantParams, n: int) -> FloatArray:
     """Return the state-independent part of A = d(process_derivative)/dX (thrust term left out), (n, n)."""
-    A = np.zeros((n, n))
-    kd = model.drag_n_per_m_s / model.mass_kg
     att = model.attitude
+    return _linear_matrix(
+        model.drag_n_per_m_s / model.mass_kg, tuple(zip(att.time_constant_s, att.damping, strict=True)), n
+    )
+
+
+def _linear_matrix(kd: float, attitude: tuple[tuple[float, float], ...], n: int) -> FloatArray:
+    A = np.zeros((n, n))
     for i in range(3):
         p, v, e, r = POS.start + i, VEL.start + i, EUL.start + i, EUL_RATE.start + i
-        T, d = att.time_constant_s[i], att.damping[i]
+        T, d = attitude[i]
         A[p, v] = 1.0
         A[v, v] = -kd
         A[e, r] = 1.0
@@ -350,14 +362,21 @@ def linear_process_matrix(model: PlantParams, n: int) -> FloatArray:
 
 
 @functools.lru_cache(maxsize=64)
-def _van_loan_q(noise: ProcessNoise, h_s: float, n: int, model: PlantParams) -> FloatArray:
-    """Return the exact discrete noise of the model's linear part over h_s (read-only, cached)."""
+def _van_loan_q(
+    psd: tuple[float, float, float],
+    drag_per_s: float,
+    attitude: tuple[tuple[float, float], ...],
+    h_s: float,
+    n: int,
+) -> FloatArray:
+    """Return the exact discrete noise of the model's linear part over h_s (cached on plain numbers)."""
+    qa, qe, qw = psd
     Qc = np.zeros((n, n))
-    Qc[VEL, VEL] = noise.acceleration_psd * np.eye(3)
-    Qc[EUL_RATE, EUL_RATE] = noise.euler_acceleration_psd * np.eye(3)
+    Qc[VEL, VEL] = qa * np.eye(3)
+    Qc[EUL_RATE, EUL_RATE] = qe * np.eye(3)
     if n == N_STATE_DISTURBANCE:
-        Qc[DIST, DIST] = noise.disturbance_psd * np.eye(3)
-    Q = van_loan_discrete_noise(linear_process_matrix(model, n), Qc, h_s)
+        Qc[DIST, DIST] = qw * np.eye(3)
+    Q = van_loan_discrete_noise(_linear_matrix(drag_per_s, attitude, n), Qc, h_s)
     Q.setflags(write=False)
     return Q
 

@@ -28,6 +28,7 @@ from companion.metrics import (
     compute_metrics,
     step_response_figures,
 )
+from companion.planning.reference import ReferenceSample
 from companion.sim.estimation_loop import EstimationRecord, SimulatedEstimation
 from companion.sim.scenarios import Scenario, StepSpec
 from companion.state import EUL, N_STATE, POS, VEL, VehicleState
@@ -158,16 +159,13 @@ def run_lockstep(
     w_walk = np.zeros(3)  # the random-walk part of the external acceleration (process_noise)
     hte_every = max(1, round(config.control.rate_hz / scenario.sensors.attitude.rate_hz))
 
-    # Whole rows per tick (one store each, not one per 3-vector); split into the record's columns at the end.
-    true_rows = np.full((n, 12), np.nan)
-    est_rows = np.full((n, 12), np.nan)
-    ref_rows = np.full((n, 6), np.nan)
-    cmd_e_rows = np.full((n, 3), np.nan)
-    t_col = np.zeros(n)
-    phase_col = np.zeros(n, dtype=np.int8)
-    thrust_col = np.zeros(n)
-    thrust_norm_col = np.zeros(n)
-    hover_col = np.zeros(n)
+    # What each tick flew, by reference (appends, not array stores, in the loop); stacked into the record's
+    # columns after it, inside the timed part. The states appended are never modified afterwards.
+    truth_log: list[FloatArray] = []
+    seen_log: list[FloatArray] = []
+    ref_log: list[ReferenceSample] = []
+    # (t, cmd roll, pitch, yaw, thrust N, normalised thrust, hover thrust)
+    scalar_log: list[tuple[float, float, float, float, float, float, float]] = []
     diverged_at: float | None = None
 
     tmap = thrust_map(config, hover_est.hover_thrust)
@@ -194,16 +192,12 @@ def run_lockstep(
             u_model = [tmap.newtons(thrust_norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad]
             estimation.command_sent(t, np.array(u_model))
 
-        t_col[k] = t
-        phase_col[k] = PHASE_CODES[ref_now.phase]
-        ref_rows[k, :3] = ref_now.position_m
-        ref_rows[k, 3:] = ref_now.velocity_m_s
-        true_rows[k] = x
-        est_rows[k] = x_seen
-        cmd_e_rows[k] = (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad)
-        thrust_col[k] = cmd.thrust_n
-        thrust_norm_col[k] = thrust_norm
-        hover_col[k] = hover_est.hover_thrust
+        truth_log.append(x)
+        seen_log.append(x_seen)
+        ref_log.append(ref_now)
+        scalar_log.append(
+            (t, cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad, cmd.thrust_n, thrust_norm, hover_est.hover_thrust)
+        )
 
         err = math.dist(x[:3].tolist(), ref_now.position_m.tolist())
         if not math.isfinite(err) or err > DIVERGENCE_M:
@@ -231,27 +225,30 @@ def run_lockstep(
             az = _vertical_acceleration(t + dt, x, u, plant, wind) + accel_sigma * rng.standard_normal()
             tilt_cos = math.cos(x_seen[EUL][0]) * math.cos(x_seen[EUL][1])
             hover_est = hte.update(hover_est, dt * hte_every, az, thrust_norm, tilt_cos)
-    wall = time.perf_counter() - wall0
 
-    def column(rows_: FloatArray, cut: slice) -> FloatArray:
-        return np.ascontiguousarray(rows_[:rows, cut])
+    true_rows, est_rows = np.array(truth_log), np.array(seen_log)
+    scalars = np.array(scalar_log)
+
+    def column(rows_: FloatArray, cut: slice | int) -> FloatArray:
+        return np.ascontiguousarray(rows_[:, cut])
 
     record = FlightRecord(
-        t_s=t_col[:rows],
-        phase=phase_col[:rows],
-        ref_position_m=column(ref_rows, POS),
-        ref_velocity_m_s=column(ref_rows, VEL),
+        t_s=column(scalars, 0),
+        phase=np.array([PHASE_CODES[r.phase] for r in ref_log], dtype=np.int8),
+        ref_position_m=np.array([r.position_m for r in ref_log], dtype=np.float64),
+        ref_velocity_m_s=np.array([r.velocity_m_s for r in ref_log], dtype=np.float64),
         true_position_m=column(true_rows, POS),
         true_velocity_m_s=column(true_rows, VEL),
         true_euler_rad=column(true_rows, EUL),
         est_position_m=column(est_rows, POS),
         est_velocity_m_s=column(est_rows, VEL),
         est_euler_rad=column(est_rows, EUL),
-        cmd_euler_rad=cmd_e_rows[:rows],
-        cmd_thrust_n=thrust_col[:rows],
-        cmd_thrust_normalised=thrust_norm_col[:rows],
-        hover_thrust=hover_col[:rows],
+        cmd_euler_rad=column(scalars, slice(1, 4)),
+        cmd_thrust_n=column(scalars, 4),
+        cmd_thrust_normalised=column(scalars, 5),
+        hover_thrust=column(scalars, 6),
     )
+    wall = time.perf_counter() - wall0  # the record's columns are part of the run
     metrics = compute_metrics(
         record,
         scenario=scenario.name,
