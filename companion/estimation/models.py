@@ -122,10 +122,11 @@ class StepCoefficients:
     #: F with its state-independent entries filled (position/velocity rows vs attitude left zero), (n, n).
     F_template: FloatArray
     #: Crank-Nicolson on the drag over h: v1 = v0 * velocity_decay + h_times_c * (acceleration).
-    velocity_decay: float = 1.0
-    h_times_c: float = 0.0
-    inverse_mass_per_kg: float = 1.0
-    gravity_m_s2: float = 0.0
+    velocity_decay: float
+    h_times_c: float
+    #: The model's 1/m and g, for the thrust and gravity accelerations.
+    inverse_mass_per_kg: float
+    gravity_m_s2: float
 
 
 def step_coefficients(model: PlantParams, h_s: float, n: int) -> StepCoefficients:
@@ -198,42 +199,20 @@ def transition(
 
     # eq. 1's thrust axis R e3 at both ends of the step and its Jacobian J in (roll, pitch, yaw), written
     # out (thrust_axis_and_jacobian's formulas; d/dyaw of the x, y components is -t_y, t_x).
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r0),
-        math.sin(r0),
-        math.cos(p0),
-        math.sin(p0),
-        math.cos(y0),
-        math.sin(y0),
-    )
+    cr, sr = math.cos(r0), math.sin(r0)
+    cp, sp = math.cos(p0), math.sin(p0)
+    cy, sy = math.cos(y0), math.sin(y0)
     crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
     t0x, t0y, t0z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp
-    j00, j01, j10, j11, j20, j21 = (
-        sy * cr - cy * srsp,
-        cy * crcp,
-        -cy * cr - sy * srsp,
-        sy * crcp,
-        -sr * cp,
-        -crsp,
-    )
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r1),
-        math.sin(r1),
-        math.cos(p1),
-        math.sin(p1),
-        math.cos(y1),
-        math.sin(y1),
-    )
+    j00, j01, j10, j11 = sy * cr - cy * srsp, cy * crcp, -cy * cr - sy * srsp, sy * crcp
+    j20, j21 = -sr * cp, -crsp
+    cr, sr = math.cos(r1), math.sin(r1)
+    cp, sp = math.cos(p1), math.sin(p1)
+    cy, sy = math.cos(y1), math.sin(y1)
     crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
     t1x, t1y, t1z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp
-    k00, k01, k10, k11, k20, k21 = (
-        sy * cr - cy * srsp,
-        cy * crcp,
-        -cy * cr - sy * srsp,
-        sy * crcp,
-        -sr * cp,
-        -crsp,
-    )
+    k00, k01, k10, k11 = sy * cr - cy * srsp, cy * crcp, -cy * cr - sy * srsp, sy * crcp
+    k20, k21 = -sr * cp, -crsp
 
     fm = u1 * c.inverse_mass_per_kg
     dvv, hc = c.velocity_decay, c.h_times_c
