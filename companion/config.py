@@ -306,6 +306,13 @@ class EstimatorNoiseConfig(Section, frozen=True):
     disturbance_m_s2_per_rt_s: NonNegative = 0.05
 
 
+class EstimatorUncontrolledNoiseConfig(Section, frozen=True):
+    """Process noise while the pilot or PX4 flies (our commands are not acting; the input is a guess)."""
+
+    acceleration_m_s2_per_rt_hz: NonNegative = 2.0
+    euler_acceleration_rad_s2_per_rt_hz: NonNegative = 5.0
+
+
 class EstimatorInitialConfig(Section, frozen=True):
     """Standard deviations of the EKF's initial estimate (per axis)."""
 
@@ -322,6 +329,7 @@ class EstimatorConfig(Section, frozen=True):
     #: Three extra states estimating an external acceleration (wind, model error) that the laws cancel.
     disturbance_states: bool = True
     process_noise: EstimatorNoiseConfig = EstimatorNoiseConfig()
+    uncontrolled_process_noise: EstimatorUncontrolledNoiseConfig = EstimatorUncontrolledNoiseConfig()
     initial_sigma: EstimatorInitialConfig = EstimatorInitialConfig()
     #: Noise of the autopilot's attitude telemetry as the filter assumes it (ATTITUDE carries none).
     attitude_sigma_deg: Positive = 0.5
@@ -577,6 +585,7 @@ def ekf_settings(config: Config) -> EkfSettings:
     """Return the EKF's settings: the configured vehicle as its model, noises, gate and history."""
     e = config.estimator
     n = e.process_noise
+    free = e.uncontrolled_process_noise
     return EkfSettings(
         model=config.vehicle.plant_params(),
         noise=ProcessNoise(
@@ -588,6 +597,11 @@ def ekf_settings(config: Config) -> EkfSettings:
         gate_sigma=e.gate_sigma,
         history_s=e.history_s,
         max_step_s=e.max_predict_step_s,
+        uncontrolled_noise=ProcessNoise(
+            acceleration_psd=free.acceleration_m_s2_per_rt_hz**2,
+            euler_acceleration_psd=free.euler_acceleration_rad_s2_per_rt_hz**2,
+            disturbance_psd=n.disturbance_m_s2_per_rt_s**2,
+        ),
     )
 
 

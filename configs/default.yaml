@@ -73,6 +73,9 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
     acceleration_m_s2_per_rt_hz: 0.1           # on each velocity axis, m/s^2/sqrt(Hz)
     euler_acceleration_rad_s2_per_rt_hz: 0.5   # on each attitude-rate state (autopilot vs eq. 2), rad/s^2/sqrt(Hz)
     disturbance_m_s2_per_rt_s: 0.05            # random walk of each disturbance state, m/s^2/sqrt(s)
+  uncontrolled_process_noise: # instead, while the pilot or PX4 flies (not OFFBOARD): the filter's input is a guess
+    acceleration_m_s2_per_rt_hz: 2.0           # m/s^2/sqrt(Hz): the camera fixes then carry the velocity
+    euler_acceleration_rad_s2_per_rt_hz: 5.0   # rad/s^2/sqrt(Hz): the autopilot's attitude carries the angles
   initial_sigma:              # standard deviations of the initial estimate, per axis
     position_m: 0.02
     velocity_m_s: 0.05

@@ -495,3 +495,22 @@ def test_that_filterpy_gives_the_same_results_within_1e_9_on_a_recorded_sequence
         ours.set_input(tick.t_s, tick.u)
         u_prev = tick.u
     assert updates > 200
+
+
+def test_that_an_input_marked_unknown_is_propagated_with_the_uncontrolled_process_noise() -> None:
+    # While the pilot or PX4 flies, the filter's input is a guess: over one second of prediction the
+    # velocity variance must grow by the uncontrolled acceleration PSD, not the (much smaller) controlled one.
+    assert SETTINGS.uncontrolled_noise is not None
+    grown = {}
+    for known in (True, False):
+        x0 = np.zeros(P0.shape[0])
+        x0[2] = 1.0
+        f = ExtendedKalmanFilter(SETTINGS, 0.0, x0, P0, HOVER_U)
+        for k in range(1, 101):
+            f.set_input(k * 0.01, HOVER_U, known=known)
+            f.predict(k * 0.01)
+        grown[known] = f.P[5, 5] - P0[5, 5]  # vertical: no tilt coupling at level flight
+    # Var(v) grows by q t (plus the disturbance states' share, the same in both runs).
+    q_known, q_free = SETTINGS.noise.acceleration_psd, SETTINGS.uncontrolled_noise.acceleration_psd
+    assert grown[False] - grown[True] == pytest.approx(q_free - q_known, rel=0.02)
+    assert grown[False] > 10.0 * grown[True]

@@ -173,7 +173,6 @@ class Daemon:
         self._started_wall = datetime.now(UTC)
         self._last_cmd: AttitudeThrustCommand | None = None
         self._last_norm = math.nan
-        self._applied_u: np.ndarray | None = None
         #: When each camera frame was handed to the daemon (by frame sequence number), for the latency split.
         self._delivered: dict[int, float] = {}
         self._last_decision: Decision | None = None
@@ -415,17 +414,18 @@ class Daemon:
         return np.array([m * g / tilt, float(euler[0]), float(euler[1]), float(euler[2])])
 
     def _record_input(self, now: float, cmd: AttitudeThrustCommand | None, norm: float, mode: str) -> None:
-        """Tell the EKF what acts on the vehicle: our command in OFFBOARD, else 'attitude held'."""
+        """Tell the EKF what acts on the vehicle: our command in OFFBOARD; otherwise a guess ('attitude
+        held at level thrust') marked unknown, so the filter widens its process noise and the camera fixes
+        carry it through the pilot's or PX4's manoeuvres (a touchdown under LAND, a pilot's POSCTL flight)."""
         if self.ekf is None:
             return
         if cmd is not None and mode == MODE_OFFBOARD:
             u = np.array([self.thrust_map_now().newtons(norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad])
-        else:
-            att = self.latest.attitude
-            euler = att.euler_rad if att is not None else self.ekf.state().euler_rad
-            u = self._hold_input(euler)
-        self._applied_u = u
-        self.ekf.set_input(now, u)
+            self.ekf.set_input(now, u)
+            return
+        att = self.latest.attitude
+        euler = att.euler_rad if att is not None else self.ekf.state().euler_rad
+        self.ekf.set_input(now, self._hold_input(euler), known=False)
 
     def _update_hover_thrust(self, now: float, norm: float, state: VehicleState | None) -> None:
         """Refine the hover thrust from the IMU's vertical acceleration while we command the thrust."""

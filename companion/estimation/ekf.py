@@ -171,6 +171,9 @@ class EkfSettings:
     history_s: float = 0.3
     #: Longest single prediction step, s (longer intervals are split so the linearisation stays local).
     max_step_s: float = 0.02
+    #: Process noise while the input is not ours (the pilot or PX4 flies: accelerations the model cannot
+    #: know); None: the same as ``noise``.
+    uncontrolled_noise: ProcessNoise | None = None
 
 
 class Outcome(enum.Enum):
@@ -283,8 +286,9 @@ class ExtendedKalmanFilter:
         # Applied-input log: action times (issue time + delay) and values; the first entry is u0, forever.
         self._u_times: list[float] = [-math.inf]
         self._u_values: list[FloatArray] = [u]
+        self._u_known: list[bool] = [True]
         self._nodes: list[_Node] = [_Node(self._t, self._x, self._P, None)]
-        self._steps: dict[float, tuple[StepCoefficients, FloatArray]] = {}
+        self._steps: dict[tuple[float, bool], tuple[StepCoefficients, FloatArray]] = {}
         self._H_position = position_jacobian(n)
         # Per sensor (attributes rather than a dict keyed by the enum: Enum.__hash__ is Python code).
         self._position = _SensorStats(gate_threshold(settings.gate_sigma, 3))
@@ -358,11 +362,12 @@ class ExtendedKalmanFilter:
 
     # --- inputs and prediction ---------------------------------------------------------------------
 
-    def set_input(self, t_s: float, u: npt.ArrayLike) -> bool:
+    def set_input(self, t_s: float, u: npt.ArrayLike, known: bool = True) -> bool:
         """Record the input U issued at t_s (acting from t_s + delay); return False if refused (non-finite).
 
         Inputs must be recorded in time order. One that takes effect before the filter's time (issued late)
-        rewinds the filter and re-propagates with it.
+        rewinds the filter and re-propagates with it. ``known=False`` marks a guess (the autopilot or the
+        pilot is flying, not our commands): it is propagated with the settings' ``uncontrolled_noise``.
         """
         uu = np.array(u, dtype=np.float64)  # a copy: the input log keeps it
         if uu.shape != (N_INPUT,) or not math.isfinite(t_s + sum(uu.tolist())):
@@ -373,6 +378,7 @@ class ExtendedKalmanFilter:
         t_act = max(t_act, self._u_times[-1])
         self._u_times.append(t_act)
         self._u_values.append(uu)
+        self._u_known.append(known)
         if t_act < self._t - TIME_EPS_S:
             self._replay_from(t_act, None)
         return True
@@ -385,16 +391,19 @@ class ExtendedKalmanFilter:
         self._nodes.append(_Node(self._t, self._x, self._P, None))
         self._prune()
 
-    def _step(self, h: float) -> tuple[StepCoefficients, FloatArray]:
-        cached = self._steps.get(h)
+    def _step(self, h: float, known: bool) -> tuple[StepCoefficients, FloatArray]:
+        cached = self._steps.get((h, known))
         if cached is None:
             if len(self._steps) > 256:  # a handful of distinct step lengths recur; bound the cache anyway
                 self._steps.clear()
+            noise = self.settings.noise
+            if not known and self.settings.uncontrolled_noise is not None:
+                noise = self.settings.uncontrolled_noise
             cached = (
                 step_coefficients(self.settings.model, h, self.n),
-                process_noise_covariance(self.settings.noise, h, self.n, self.settings.model),
+                process_noise_covariance(noise, h, self.n, self.settings.model),
             )
-            self._steps[h] = cached
+            self._steps[(h, known)] = cached
         return cached
 
     def _propagate(self, t_to: float) -> None:
@@ -407,14 +416,15 @@ class ExtendedKalmanFilter:
         while t_to - t > TIME_EPS_S:
             i = bisect.bisect_right(times, t + TIME_EPS_S) - 1  # the input acting from t on
             u = self._u_values[i]
+            known = self._u_known[i]
             seg_end = times[i + 1] if i + 1 < len(times) and times[i + 1] < t_to - TIME_EPS_S else t_to
             while seg_end - t > TIME_EPS_S:
                 h = seg_end - t
                 if h > max_step:
                     # Equal pieces, so the linearisation stays local without leaving a sliver at the end.
                     h = h / math.ceil(h / max_step - 1e-12)
-                cached = steps.get(h)
-                coefficients, Q = cached if cached is not None else self._step(h)
+                cached = steps.get((h, known))
+                coefficients, Q = cached if cached is not None else self._step(h, known)
                 x, F = transition(x, u, model, coefficients, wrap_yaw=True)
                 P = predict_covariance(P, F, Q)
                 t = seg_end if seg_end - (t + h) <= TIME_EPS_S else t + h
@@ -544,3 +554,4 @@ class ExtendedKalmanFilter:
             if i > 0:
                 del times[:i]
                 del self._u_values[:i]
+                del self._u_known[:i]
