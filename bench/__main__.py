@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop"]
+GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios"]
 
 
 def machine() -> dict[str, Any]:
