@@ -106,7 +106,7 @@ def plot_flight(record: FlightRecord, out: Path, *, title: str, has_truth: bool)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = record.t_s
+    t = record.t_s - record.t_s[0] if len(record.t_s) else record.t_s  # time since the log began
     in_mission = record.phase >= 0
     route = record.phase == PHASE_CODES[Phase.ROUTE]
     vehicle = record.true_position_m if has_truth else record.est_position_m
@@ -140,7 +140,7 @@ def plot_flight(record: FlightRecord, out: Path, *, title: str, has_truth: bool)
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(t, ref[:, 2], "k--", lw=1, label="reference")
     ax.plot(t, vehicle[:, 2], "C0", lw=1, label="vehicle (true)" if has_truth else "vehicle (EKF)")
-    ax.set_xlabel("t, s")
+    ax.set_xlabel("t since the log began, s")
     ax.set_ylabel("z (up), m")
     ax.grid(True, alpha=0.3)
     ax.legend()
@@ -155,7 +155,7 @@ def plot_flight(record: FlightRecord, out: Path, *, title: str, has_truth: bool)
         ax.set_ylabel(f"{name}, m/s")
         ax.grid(True, alpha=0.3)
     axes[0].legend()
-    axes[-1].set_xlabel("t, s")
+    axes[-1].set_xlabel("t since the log began, s")
     save(fig, "velocity.png")
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
@@ -164,7 +164,7 @@ def plot_flight(record: FlightRecord, out: Path, *, title: str, has_truth: bool)
     if np.any(route):
         cross = polyline_distance(vehicle[route], ref[route])
         ax.plot(t[route], cross * 1000.0, "C2", lw=0.8, label="cross-track")
-    ax.set_xlabel("t, s")
+    ax.set_xlabel("t since the log began, s")
     ax.set_ylabel("error, mm")
     ax.grid(True, alpha=0.3)
     ax.legend()
