@@ -201,6 +201,13 @@ class ExecutiveConfig(Section, frozen=True):
 FilePath = Annotated[str, msgspec.Meta(min_length=1, max_length=4096, pattern=r"^[^\x00]+$")]
 
 
+class DaemonFaultsConfig(Section, frozen=True):
+    """Fault injection in the daemon itself (testing only; no effect at the defaults)."""
+
+    #: Every flight-log file write sleeps this long (a slow or dying SD card), ms.
+    log_write_delay_ms: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 0.0
+
+
 class DaemonConfig(Section, frozen=True):
     """Where the daemon keeps its socket, state and logs, and how it shuts down."""
 
@@ -214,6 +221,8 @@ class DaemonConfig(Section, frozen=True):
     log_dir: FilePath = "/var/log/companion"
     log_flush_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 1.0
     log_fsync: bool = False
+    #: Flight-log rows waiting for the disk at most (60 s at 100 Hz); beyond, rows are dropped and counted.
+    log_queue_rows: Annotated[int, msgspec.Meta(ge=10, le=1_000_000)] = 6000
     #: How long SIGTERM waits for a landing before stopping anyway, s.
     shutdown_timeout_s: Positive = 30.0
     #: The ticker wakes this early and yields until the deadline (asyncio's timers are ~1 ms late), ms.
@@ -222,6 +231,7 @@ class DaemonConfig(Section, frozen=True):
     gil_switch_interval_ms: Annotated[float, msgspec.Meta(ge=0.1, le=10.0)] = 0.5
     #: local: wall-clock monotonic time; vehicle: run at the vehicle's pace (PX4 SITL's lockstep clock).
     clock: Literal["local", "vehicle"] = "local"
+    faults: DaemonFaultsConfig = DaemonFaultsConfig()
 
 
 # --- link --------------------------------------------------------------------------------------------
@@ -259,6 +269,34 @@ class TruthConfig(Section, frozen=True):
     origin: GeodeticOriginConfig = GeodeticOriginConfig()
 
 
+class LinkFaultsConfig(Section, frozen=True):
+    """Fault injection on the link's transport (testing only; no effect while ``enabled`` is false).
+
+    Each direction (``rx``: autopilot -> companion, ``tx``: companion -> autopilot) draws its own seeded
+    faults per packet: independent loss, loss bursts, delay plus jitter, duplication, reordering and
+    corrupted bytes (see :mod:`companion.link.faults`).
+    """
+
+    enabled: bool = False
+    seed: int = 0
+    direction: Literal["both", "rx", "tx"] = "both"
+    #: Probability that a packet is lost.
+    loss: Fraction = 0.0
+    #: Loss bursts: they start at this mean rate (Poisson), each loses every packet for ``burst_ms``.
+    burst_per_s: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 0.0
+    burst_ms: Annotated[float, msgspec.Meta(ge=0.0, le=60000.0)] = 200.0
+    #: Every packet is delayed by delay_ms plus a uniform random 0..jitter_ms (reorders when jitter > gap).
+    delay_ms: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 0.0
+    jitter_ms: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 0.0
+    #: Probability that a packet is delivered twice.
+    duplicate: Fraction = 0.0
+    #: Probability that a packet is held back and delivered after the next one.
+    reorder: Fraction = 0.0
+    #: Probability that a packet has ``corrupt_bytes`` of its bytes changed.
+    corrupt: Fraction = 0.0
+    corrupt_bytes: Annotated[int, msgspec.Meta(ge=1, le=255)] = 1
+
+
 class LinkConfig(Section, frozen=True):
     """The MAVLink link to PX4."""
 
@@ -280,6 +318,7 @@ class LinkConfig(Section, frozen=True):
     signing: SigningConfig = SigningConfig()
     vision: VisionForwardConfig = VisionForwardConfig()
     truth: TruthConfig = TruthConfig()
+    faults: LinkFaultsConfig = LinkFaultsConfig()
 
     def __post_init__(self) -> None:
         from companion.errors import LinkError
@@ -290,6 +329,8 @@ class LinkConfig(Section, frozen=True):
                 parse_connection(text)
             except LinkError as exc:
                 raise ValueError(f"{key}: {exc}") from None
+        if self.faults.enabled and self.backend != "pymavlink":
+            raise ValueError("faults: fault injection needs the pymavlink backend (MAVSDK owns its sockets)")
 
 
 # --- estimator ---------------------------------------------------------------------------------------
@@ -380,6 +421,28 @@ class SyntheticCameraConfig(Section, frozen=True):
             raise ValueError(f"black must be < white, got {self.black} >= {self.white}")
 
 
+class CameraFaultWindow(Section, frozen=True):
+    """One injected camera fault: what, and when (s after ``camera.faults.relative_to``)."""
+
+    #: freeze: the last image is delivered again and again (new timestamps); dropout: no frames at all;
+    #: false_marker: a marker ``marker_id`` drawn at ``position_px`` (the layout's own id: a decoy twin);
+    #: half_out_of_view: the image is shifted so that its border cuts the vehicle's marker in half.
+    kind: Literal["freeze", "dropout", "false_marker", "half_out_of_view"]
+    start_s: Annotated[float, msgspec.Meta(ge=0.0)]
+    duration_s: Annotated[float, msgspec.Meta(gt=0.0)]
+    marker_id: Annotated[int, msgspec.Meta(ge=0)] = 7
+    position_px: tuple[float, float] = (80.0, 80.0)
+    size_px: Annotated[float, msgspec.Meta(ge=8.0, le=1000.0)] = 40.0
+
+
+class CameraFaultsConfig(Section, frozen=True):
+    """Camera fault injection (testing only): time windows of freeze, dropout, false markers, cut markers."""
+
+    #: route: windows count from the start of the current route (each flight's); start: from the first frame.
+    relative_to: Literal["route", "start"] = "route"
+    windows: tuple[CameraFaultWindow, ...] = ()
+
+
 CameraSource = Literal["synthetic", "v4l2", "gstreamer", "file", "folder", "picamera2"]
 
 
@@ -399,6 +462,7 @@ class CameraConfig(Section, frozen=True):
     calibration_file: str | None = None
     intrinsics: IntrinsicsConfig = IntrinsicsConfig()
     synthetic: SyntheticCameraConfig = SyntheticCameraConfig()
+    faults: CameraFaultsConfig = CameraFaultsConfig()
 
 
 ArucoDictionary = Literal[
@@ -509,6 +573,9 @@ class VisionConfig(Section, frozen=True):
     onboard: OnboardCameraConfig = OnboardCameraConfig()
     detector: DetectorConfig = DetectorConfig()
     pose: PoseConfig = PoseConfig()
+    #: Refuse a new frame whose pixels equal the previous one's: a frozen driver re-delivering its buffer
+    #: with fresh timestamps (real sensors are never noise-free; turn off for a noiseless synthetic camera).
+    refuse_frozen_frames: bool = True
 
 
 # --- logging -----------------------------------------------------------------------------------------
@@ -654,10 +721,12 @@ def decode(data: Any, type_: type[S], source: str = "config") -> S:
     """Return ``data`` (parsed YAML) validated into ``type_``; raise ConfigError naming key path and value."""
     if data is None:
         data = {}
-    for where_bad, value in _non_finite(data):
-        raise ConfigError(f"{source}: {_format_path(where_bad)}: must be a finite number, got {value}")
     try:
+        for where_bad, value in _non_finite(data):
+            raise ConfigError(f"{source}: {_format_path(where_bad)}: must be a finite number, got {value}")
         return msgspec.convert(data, type_)
+    except RecursionError:
+        raise ConfigError(f"{source}: (top level): nested too deeply") from None
     except msgspec.ValidationError as exc:
         text = str(exc)
         message, _, where = text.rpartition(" - at `")
@@ -694,6 +763,10 @@ def read_yaml(path: Path) -> Any:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         raise ConfigError(f"{path}: invalid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid YAML: nested too deeply") from None
+    except Exception as exc:  # PyYAML's constructors raise ValueError/AttributeError on bad tagged scalars
+        raise ConfigError(f"{path}: invalid YAML: {type(exc).__name__}: {exc}") from None
 
 
 def apply_override(data: dict[str, Any], assignment: str) -> None:
@@ -704,7 +777,7 @@ def apply_override(data: dict[str, Any], assignment: str) -> None:
         raise ConfigError(f"--set {assignment!r}: expected key.path=value")
     try:
         value = yaml.safe_load(raw)
-    except yaml.YAMLError:
+    except Exception:  # YAMLError, and what PyYAML's constructors raise on bad tagged scalars
         raise ConfigError(f"--set {key}: cannot parse value {raw!r}") from None
     node = data
     parts = key.split(".")

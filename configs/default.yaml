@@ -38,6 +38,13 @@ camera:                       # where frames come from (companion.vision.camera)
     clutter: 0                # random shapes drawn behind the markers (contours the detector must reject)
     supersample: 4            # anti-aliasing: planes are drawn at least this many times finer (small ones up to 16), then area-averaged
     seed: 0                   # noise and clutter seed
+  faults:                     # camera fault injection (testing only; companion/vision/faults.py)
+    relative_to: route        # route: windows count from the start of each flight's route | start: from the first frame
+    windows: []               # e.g. [{kind: dropout, start_s: 3.0, duration_s: 2.0}]; a window's keys:
+                              #   kind: freeze (the last image again, new timestamps) | dropout (no frames) |
+                              #         false_marker (a marker drawn into the image) | half_out_of_view (the image border cuts the marker; synthetic source)
+                              #   start_s, duration_s: when, s; false_marker only: marker_id (default 7; the layout's own id = a decoy twin),
+                              #   position_px [u, v] (default [80, 80]) and size_px (default 40) of the drawn marker
 
 vision:                       # marker detection and pose (companion.vision)
   dictionary: DICT_4X4_50     # cv2.aruco dictionary: DICT_{4X4,5X5,6X6,7X7}_{50,100,250,1000}, DICT_ARUCO_ORIGINAL, DICT_ARUCO_MIP_36h12, DICT_APRILTAG_{16h5,25h9,36h10,36h11}
@@ -66,6 +73,7 @@ vision:                       # marker detection and pose (companion.vision)
     corner_sigma_px: 0.1      # corner noise floor, px: the covariance uses max(this, the fit's residual sigma)
     covariance_inflation: 1.5 # multiplies the standard deviations (calibration and model errors the fit cannot see)
     min_sigma_m: 0.001        # floor on each axis' standard deviation, m
+  refuse_frozen_frames: true  # refuse a new frame with exactly the previous frame's pixels (a frozen driver); false for a noiseless synthetic camera
 
 estimator:                    # the EKF of eq. 10 (companion.estimation): camera fixes + autopilot attitude
   disturbance_states: true    # 3 extra states: external acceleration (wind, model error), ENU m/s^2, cancelled by the laws
@@ -159,6 +167,19 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
       latitude_deg: 47.397742
       longitude_deg: 8.545594
       altitude_m: 489.4
+  faults:                     # fault injection on the link's transport (testing only; pymavlink backend; companion/link/faults.py)
+    enabled: false            # false: no effect at all
+    seed: 0                   # seed of the fault draws (rx uses seed, tx seed + 1)
+    direction: both           # both | rx (autopilot -> companion) | tx (companion -> autopilot)
+    loss: 0.0                 # probability that a packet is lost
+    burst_per_s: 0.0          # loss bursts start at this mean rate, 1/s (Poisson) ...
+    burst_ms: 200.0           # ... and lose every packet for this long, ms
+    delay_ms: 0.0             # every packet is delayed by delay_ms plus a uniform random 0..jitter_ms, ms
+    jitter_ms: 0.0
+    duplicate: 0.0            # probability that a packet is delivered twice
+    reorder: 0.0              # probability that a packet is held back and delivered after the next one
+    corrupt: 0.0              # probability that a packet has corrupt_bytes random bytes changed
+    corrupt_bytes: 1
 
 daemon:
   control_socket: /run/companion/control.sock   # Unix socket of the operator CLI
@@ -169,10 +190,13 @@ daemon:
   log_dir: /var/log/companion     # flight logs go to LOG_DIR/flights/<time>-<mission>/
   log_flush_interval_s: 1.0   # flight log reaches the OS at least this often, s (<= 1)
   log_fsync: false            # also fsync each flush (protects against power loss; costs SD-card writes)
+  log_queue_rows: 6000        # flight-log rows waiting for a slow disk at most (60 s at 100 Hz); beyond, rows are dropped and counted (events never)
   shutdown_timeout_s: 30.0    # SIGTERM while airborne: wait this long for the landing, s
   timer_spin_ms: 1.5          # 100 Hz ticker wakes this early and yields to the deadline, ms
   gil_switch_interval_ms: 0.5 # Python's GIL switch interval (default 5 ms would let the camera threads delay a tick), ms
   clock: local                # local (monotonic wall time) | vehicle (follow ATTITUDE.time_boot_ms: PX4 SITL's lockstep clock drifts from wall time; pymavlink backend)
+  faults:                     # fault injection in the daemon (testing only)
+    log_write_delay_ms: 0.0   # every flight-log file write sleeps this long (a slow SD card), ms
 
 logging:
   level: info                 # debug | info | warning | error

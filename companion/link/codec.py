@@ -83,12 +83,19 @@ def load_signing_key(path: Path) -> bytes:
         raise LinkError(f"signing key file {path}: no such file") from None
     except OSError as exc:
         raise LinkError(f"signing key file {path}: cannot read: {exc.strerror}") from None
+    except ValueError:  # a NUL byte in the path
+        raise LinkError(f"signing key file {str(path)!r}: not a valid path") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise LinkError(f"signing key file {path}: not a regular file")
     if st.st_mode & (stat.S_IROTH | stat.S_IWOTH):
         raise LinkError(
             f"signing key file {path}: mode {stat.S_IMODE(st.st_mode):04o} lets every user read it; "
             f"run chmod 600 {path}"
         )
-    raw = path.read_bytes()
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise LinkError(f"signing key file {path}: cannot read: {exc.strerror}") from None
     text = raw.strip()
     if len(text) == 64:
         try:

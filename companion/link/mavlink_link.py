@@ -23,6 +23,7 @@ from companion.errors import LinkError
 from companion.link import px4
 from companion.link.base import SetpointWatchdog
 from companion.link.codec import MavlinkCodec, MavlinkMessage, dialect, load_signing_key
+from companion.link.faults import FaultyTransport
 from companion.link.px4 import CommandLong, CommandResult, CommandTracker
 from companion.link.telemetry import (
     BatteryState,
@@ -45,6 +46,10 @@ from companion.messages import AttitudeSample, ImuSample, PositionFix
 Clock = Callable[[], float]
 
 _HOUSEKEEPING_PERIOD_S = 0.02
+#: A telemetry sample mapped later than its arrival by more than this carries a bad stamp, s.
+_FUTURE_TOLERANCE_S = 0.01
+_ATTITUDE_FIELDS = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+_QUATERNION_FIELDS = ("q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed")
 
 
 class MavlinkLink:
@@ -61,9 +66,9 @@ class MavlinkLink:
         self.clock = clock
         #: Called with the vehicle's own time (s) of every stamped message, so a clock can follow it.
         self.time_observer = time_observer
-        self._transport = (
-            transport if transport is not None else open_transport(parse_connection(config.connection))
-        )
+        raw = transport if transport is not None else open_transport(parse_connection(config.connection))
+        # Fault injection (tests, benches) sits between the socket and the codec; off: not even built.
+        self._transport: Transport = FaultyTransport(raw, config.faults) if config.faults.enabled else raw
         key = load_signing_key(Path(config.signing.key_file)) if config.signing.key_file else None
         self.codec = MavlinkCodec(
             config.system_id, config.component_id, signing_key=key, link_id=config.signing.link_id
@@ -90,6 +95,8 @@ class MavlinkLink:
         self.vision_sent = 0
         self.watchdog_lands = 0
         self.timesync_replies = 0
+        #: Telemetry samples dropped: non-finite values or an outlier timestamp.
+        self.telemetry_rejected = 0
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
@@ -164,19 +171,28 @@ class MavlinkLink:
         if name == "ATTITUDE" and self.time_observer is not None:
             self.time_observer(msg.time_boot_ms * 1e-3)
         if name == "ATTITUDE":
-            if self.config.attitude_message == "ATTITUDE":
+            if self.config.attitude_message == "ATTITUDE" and self._finite(msg, _ATTITUDE_FIELDS):
                 t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
-                self.attitude.put(attitude_from_attitude(msg, t))
+                if self._in_time(t, now):
+                    self.attitude.put(attitude_from_attitude(msg, t))
         elif name == "ATTITUDE_QUATERNION":
-            if self.config.attitude_message == "ATTITUDE_QUATERNION":
+            wanted = self.config.attitude_message == "ATTITUDE_QUATERNION"
+            if wanted and self._finite(msg, _QUATERNION_FIELDS):
+                if math.fsum(getattr(msg, f) ** 2 for f in ("q1", "q2", "q3", "q4")) < 0.5:
+                    self.telemetry_rejected += 1  # not a rotation (PX4 sends unit quaternions)
+                    return
                 t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
-                self.attitude.put(attitude_from_quaternion(msg, t))
+                if self._in_time(t, now):
+                    self.attitude.put(attitude_from_quaternion(msg, t))
         elif name == "HIGHRES_IMU":
-            t = self._remote_clock.to_local(msg.time_usec * 1e-6, now)
-            self.imu.put(imu_from_highres(msg, t))
+            if self._finite(msg, ("xacc", "yacc", "zacc")):
+                t = self._remote_clock.to_local(msg.time_usec * 1e-6, now)
+                if self._in_time(t, now):
+                    self.imu.put(imu_from_highres(msg, t))
         elif name == "LOCAL_POSITION_NED":
-            t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
-            self.local_position.put(local_position_from_ned(msg, t))
+            if self._finite(msg, ("x", "y", "z", "vx", "vy", "vz")):
+                t = self._remote_clock.to_local(msg.time_boot_ms * 1e-3, now)
+                self.local_position.put(local_position_from_ned(msg, t))
         elif name == "SYS_STATUS":
             self.battery.put(battery_from_sys_status(msg, now))
         elif name == "EXTENDED_SYS_STATE":
@@ -195,6 +211,21 @@ class MavlinkLink:
             # Answer PX4's time sync requests so that it can map our timestamps (vision fixes).
             self._send(dialect.MAVLink_timesync_message(int(now * 1e9), msg.ts1))
             self.timesync_replies += 1
+
+    def _finite(self, msg: MavlinkMessage, fields: tuple[str, ...]) -> bool:
+        """Return whether the message's fields are finite numbers; otherwise drop it and count it."""
+        if all(math.isfinite(getattr(msg, f)) for f in fields):
+            return True
+        self.telemetry_rejected += 1
+        return False
+
+    def _in_time(self, t_s: float, now: float) -> bool:
+        """Return whether a sample's mapped time is usable (not in the future: a stamp the remote clock
+        refused as an outlier); otherwise drop it and count it."""
+        if t_s <= now + _FUTURE_TOLERANCE_S:  # also refuses NaN
+            return True
+        self.telemetry_rejected += 1
+        return False
 
     # --- background ---------------------------------------------------------------------------------------
 
@@ -334,9 +365,13 @@ class MavlinkLink:
             watchdog_trips=self._watchdog.trips,
             watchdog_lands=self.watchdog_lands,
             timesync_replies=self.timesync_replies,
+            telemetry_rejected=self.telemetry_rejected,
+            clock_outliers=self._remote_clock.outliers,
         )
         for box in (self.attitude, self.imu, self.status, self.battery, self.local_position):
             out[f"mailbox_{box.name}_drops"] = box.drops
+        if isinstance(self._transport, FaultyTransport):
+            out.update(self._transport.stats())
         return out
 
 

@@ -109,20 +109,34 @@ class RemoteClock:
     jump back of the remote clock (a reboot) resets it.
     """
 
-    def __init__(self, window_s: float = 5.0) -> None:
+    def __init__(self, window_s: float = 5.0, max_jump_s: float = 1.0) -> None:
         self.window_s = window_s
+        #: A sample that would pull the offset down by more than this is an outlier (a stamp far in the
+        #: future: a corrupted frame that passed the CRC); it is mapped with the current offset, not adopted.
+        self.max_jump_s = max_jump_s
         self._offset_s: float | None = None
         self._offset_at_s = -math.inf
         self._last_remote_s = -math.inf
         self.resets = 0
+        self.outliers = 0
 
     def to_local(self, remote_s: float, arrival_s: float) -> float:
-        """Return the daemon time of a sample stamped ``remote_s`` (vehicle clock) at ``arrival_s``."""
+        """Return the daemon time of a sample stamped ``remote_s`` (vehicle clock) at ``arrival_s``.
+
+        The result is never later than ``arrival_s`` except for an outlier stamp, which maps into the
+        future (callers drop samples from the future).
+        """
+        if not math.isfinite(remote_s):
+            self.outliers += 1
+            return math.nan
         if remote_s < self._last_remote_s - 1.0:
             self._offset_s = None
             self.resets += 1
-        self._last_remote_s = remote_s
         offset = arrival_s - remote_s
+        if self._offset_s is not None and offset < self._offset_s - self.max_jump_s:
+            self.outliers += 1
+            return remote_s + self._offset_s
+        self._last_remote_s = remote_s
         if (
             self._offset_s is None
             or offset <= self._offset_s
