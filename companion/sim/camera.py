@@ -280,6 +280,13 @@ class SyntheticCamera:
         """Return the grayscale image (H, W) uint8 of the markers for a vehicle at this true pose."""
         return self._renderer.render(self._planes, self.geometry.object_in_camera(position_m, q_wxyz))
 
+    def marker_centres_px(self, position_m: npt.ArrayLike, q_wxyz: npt.ArrayLike) -> FloatArray:
+        """Return where the markers' centres appear (pinhole pixels, shape (N, 2)) for this true pose."""
+        T_CO = self.geometry.object_in_camera(position_m, q_wxyz)
+        centres_c = T_CO.apply(np.array([m.T_OM.t_m for m in self.geometry.markers]))
+        K = self.calibration.camera_matrix
+        return np.asarray(centres_c[:, :2] / centres_c[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2])
+
     def render(self, t_s: float, position_m: npt.ArrayLike, q_wxyz: npt.ArrayLike) -> Frame:
         """Return the next frame, captured at ``t_s``, of the vehicle at ``position_m`` (ENU) / ``q_wxyz``."""
         image = self.render_image(position_m, q_wxyz)
@@ -323,6 +330,8 @@ class SyntheticSource:
         self._next_s: float | None = None
         self._remaining = max_frames
         self._closed = False
+        #: The true pose of the last rendered frame (None before the first).
+        self.last_pose: TruePose | None = None
 
     def read(self) -> Frame | None:
         """Return the next rendered frame (blocking until its time), or None when the stream has ended."""
@@ -339,8 +348,17 @@ class SyntheticSource:
                 continue
             if self._remaining is not None:
                 self._remaining -= 1
+            self.last_pose = pose
             return self._camera.render(self._clock(), pose.position_m, pose.q_wxyz)
         return None
+
+    def marker_centre_px(self) -> tuple[float, float] | None:
+        """Return where the first marker's centre is in the last rendered frame, px (None before one)."""
+        pose = self.last_pose
+        if pose is None:
+            return None
+        u, v = self._camera.marker_centres_px(pose.position_m, pose.q_wxyz)[0]
+        return float(u), float(v)
 
     def close(self) -> None:
         """Stop producing frames."""

@@ -108,6 +108,9 @@ class Detections:
     at_border_ids: tuple[int, ...] = ()
     #: Markers whose edge refinement failed, kept with the detector's corners.
     refine_fallbacks: int = 0
+    #: Layout ids seen more than once in the image (a decoy, a reflection): every copy is refused, since
+    #: fitting one marker's corners to two places gives a pose that is neither.
+    duplicate_ids: tuple[int, ...] = ()
 
 
 class MarkerDetector:
@@ -167,10 +170,13 @@ class MarkerDetector:
         at_border: list[int] = []
         fallbacks = 0
         undistort = self._undistort if self._distorted else None
-        for marker_corners, marker_id in zip(corners, ids.ravel(), strict=True):
-            mid = int(marker_id)
+        seen = [int(i) for i in ids.ravel()]
+        duplicates = sorted({i for i in seen if i in self._ids and seen.count(i) > 1})
+        for marker_corners, mid in zip(corners, seen, strict=True):
             if mid not in self._ids:
                 unknown.append(mid)
+                continue
+            if mid in duplicates:
                 continue
             c = np.asarray(marker_corners, dtype=np.float64).reshape(4, 2)
             if (
@@ -189,7 +195,7 @@ class MarkerDetector:
             if refined is None:
                 refined = c if undistort is None else undistort(c)
             observations.append(MarkerObservation(mid, refined))
-        return Detections(tuple(observations), tuple(unknown), tuple(at_border), fallbacks)
+        return Detections(tuple(observations), tuple(unknown), tuple(at_border), fallbacks, tuple(duplicates))
 
 
 # --- pose ----------------------------------------------------------------------------------------------

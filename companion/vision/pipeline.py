@@ -8,6 +8,7 @@ its :class:`RejectReason`; :attr:`VisionPipeline.counters` is the snapshot for `
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
@@ -53,6 +54,10 @@ class RejectReason(StrEnum):
     POSE_FAILED = "pose_failed"
     #: OpenCV raised on this frame.
     CV_ERROR = "cv_error"
+    #: A new frame with exactly the previous frame's pixels: a frozen camera re-delivering a stale image.
+    FROZEN = "frozen"
+    #: The layout's marker seen twice (a decoy or a reflection): no position can be trusted.
+    DUPLICATE_ID = "duplicate_id"
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,8 @@ class VisionCounters:
     at_border: int
     pose_failed: int
     cv_error: int
+    frozen: int
+    duplicate_id: int
     #: Markers whose edge refinement failed and used the detector's corners instead.
     refine_fallbacks: int
     #: Fixes where the prediction chose an IPPE solution other than the lowest-error one.
@@ -84,8 +91,13 @@ class VisionPipeline:
         geometry: CameraGeometry,
         calibration: CameraCalibration,
         pose: PoseConfig = PoseConfig(),  # noqa: B008 - frozen, immutable default
+        *,
+        refuse_frozen: bool = True,
     ) -> None:
         self.detector = detector
+        self.refuse_frozen = refuse_frozen
+        #: The last frame's number and pixels (to recognise a frozen camera).
+        self._previous: tuple[int, npt.NDArray[np.uint8]] | None = None
         self.solver = solver
         self.geometry = geometry
         self.calibration = calibration
@@ -113,7 +125,14 @@ class VisionPipeline:
             config.vision.detector,
         )
         solver = PoseSolver(geometry.markers, calib.camera_matrix, config.vision.pose)
-        return cls(detector, solver, geometry, calib, config.vision.pose)
+        return cls(
+            detector,
+            solver,
+            geometry,
+            calib,
+            config.vision.pose,
+            refuse_frozen=config.vision.refuse_frozen_frames,
+        )
 
     @property
     def counters(self) -> VisionCounters:
@@ -129,6 +148,8 @@ class VisionPipeline:
             at_border=r[RejectReason.AT_BORDER],
             pose_failed=r[RejectReason.POSE_FAILED],
             cv_error=r[RejectReason.CV_ERROR],
+            frozen=r[RejectReason.FROZEN],
+            duplicate_id=r[RejectReason.DUPLICATE_ID],
             refine_fallbacks=self._refine_fallbacks,
             prediction_overrides=self._overrides,
         )
@@ -172,11 +193,27 @@ class VisionPipeline:
         gray = self._gray(frame)
         if gray is None or frame is None:
             return None
+        t_s, seq = getattr(frame, "t_s", None), getattr(frame, "seq", None)
+        if (
+            not isinstance(t_s, float | int)
+            or not math.isfinite(t_s)
+            or not isinstance(seq, int | np.integer)
+        ):
+            self._reject(RejectReason.BAD_FRAME)  # a fix must carry a usable capture time
+            return None
+        if self.refuse_frozen:
+            previous, self._previous = self._previous, (int(seq), gray.copy())
+            # The same frame processed again is not frozen; a *new* frame with identical pixels is.
+            if previous is not None and previous[0] != int(seq) and np.array_equal(previous[1], gray):
+                self._reject(RejectReason.FROZEN)
+                return None
         try:
             detections = self.detector.detect(gray)
             self._refine_fallbacks += detections.refine_fallbacks
             if not detections.observations:
-                if detections.at_border_ids:
+                if detections.duplicate_ids:
+                    self._reject(RejectReason.DUPLICATE_ID)
+                elif detections.at_border_ids:
                     self._reject(RejectReason.AT_BORDER)
                 elif detections.unknown_ids:
                     self._reject(RejectReason.UNKNOWN_ID)
