@@ -6,10 +6,11 @@ Layout of ``LOGDIR``::
     events.jsonl  one JSON object per line: {"t_s", "wall_time", "event", ...}
     meta.json     version, config, mission, start time
 
-Rows go through a bounded queue to a writer thread, so a slow disk never stalls the control loop; the
-writer flushes to the OS at least every ``flush_interval_s`` (a crash of the process loses at most that
-much; ``fsync`` optionally protects against power loss too). When the queue is full (the disk is slower
-than 100 rows/s for longer than the queue lasts) rows are dropped and counted, never blocking the loop.
+Rows and events go to a writer thread, so a slow disk never stalls the control loop; the writer flushes
+to the OS at least every ``flush_interval_s`` (a crash of the process loses at most that much; ``fsync``
+optionally protects against power loss too). When the row queue is full (the disk is slower than 100
+rows/s for longer than the queue lasts) rows are dropped and counted, never blocking the loop; events have
+their own queue and are written first.
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ import csv
 import json
 import math
 import os
-import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
@@ -71,8 +72,6 @@ COLUMNS: tuple[str, ...] = (
 )
 _STRING_COLUMNS = {"state", "phase"}
 
-_STOP = object()
-
 
 def _format(value: object) -> str:
     if isinstance(value, str):
@@ -87,7 +86,14 @@ def _format(value: object) -> str:
 
 
 class FlightLogWriter:
-    """Writes one flight's log directory from the daemon without blocking it."""
+    """Writes one flight's log directory from the daemon without blocking it.
+
+    Two hand-offs to the writer thread, neither of which ever blocks the caller: rows (bounded at
+    ``queue_rows``; when full, new rows are dropped and counted) and events (rare and precious: they wait
+    in their own queue, which only a disk hung for hours could fill — then they too are counted as
+    dropped). ``before_write`` runs before every file write, in the writer thread (fault injection: a
+    slow SD card sleeps there).
+    """
 
     def __init__(
         self,
@@ -97,16 +103,27 @@ class FlightLogWriter:
         flush_interval_s: float = 1.0,
         queue_rows: int = 6000,
         fsync: bool = False,
+        before_write: Callable[[], object] | None = None,
+        max_events: int = 10_000,
     ) -> None:
         self.directory = directory
         directory.mkdir(parents=True, exist_ok=True)
         (directory / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n", encoding="utf-8")
         self.flush_interval_s = flush_interval_s
         self.fsync = fsync
-        self._queue: queue.Queue[object] = queue.Queue(maxsize=queue_rows)
+        self.before_write = before_write
+        self.queue_rows = queue_rows
+        self.max_events = max_events
+        # deque append/popleft are atomic: the loop appends, the writer thread pops; no lock on the loop.
+        self._rows: deque[tuple[object, ...]] = deque()
+        self._pending_events: deque[dict[str, Any]] = deque()
+        self._wake = threading.Event()
+        self._stopping = False
         self.rows_written = 0
         self.rows_dropped = 0
+        self.max_row_depth = 0
         self.events_written = 0
+        self.events_dropped = 0
         self.write_errors = 0
         self._table: TextIO = (directory / "flight.csv").open("w", encoding="utf-8", newline="")
         self._events: TextIO = (directory / "events.jsonl").open("a", encoding="utf-8")
@@ -120,41 +137,64 @@ class FlightLogWriter:
         """Queue one table row (values in :data:`COLUMNS` order); dropped and counted if the queue is full."""
         if len(values) != len(COLUMNS):
             raise ValueError(f"flight log row has {len(values)} values, expected {len(COLUMNS)}")
-        try:
-            self._queue.put_nowait(("row", tuple(values)))
-        except queue.Full:
+        depth = len(self._rows)
+        if depth >= self.queue_rows or self._stopping:
             self.rows_dropped += 1
+            return
+        self._rows.append(tuple(values))
+        self.max_row_depth = max(self.max_row_depth, depth + 1)
+        self._wake.set()
 
     def event(self, t_s: float, text: str, **fields: Any) -> None:
-        """Queue one event line (events are never dropped: they wait if the queue is full)."""
+        """Queue one event line; never blocks (events wait in their own queue while the disk is slow)."""
         record = {"t_s": round(t_s, 4), "wall_time": datetime.now(UTC).isoformat(), "event": text, **fields}
-        self._queue.put(("event", record))
+        if len(self._pending_events) >= self.max_events:
+            self.events_dropped += 1
+            return
+        self._pending_events.append(record)
+        self._wake.set()
+
+    def _write(self, f: TextIO, text: str) -> None:
+        if self.before_write is not None:
+            self.before_write()
+        f.write(text)
 
     def _run(self) -> None:
         last_flush = time.monotonic()
         while True:
-            try:
-                item = self._queue.get(timeout=self.flush_interval_s / 2)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            if isinstance(item, tuple):
-                kind: str = item[0]
-                payload: Any = item[1]
-                try:
-                    if kind == "row":
-                        self._csv.writerow([_format(v) for v in payload])
-                        self.rows_written += 1
-                    else:
-                        self._events.write(json.dumps(payload, default=str) + "\n")
+            self._wake.wait(self.flush_interval_s / 2)
+            self._wake.clear()
+            stopping = self._stopping
+            # Events first: a slow disk delays them behind at most the row being written.
+            while self._pending_events or self._rows:
+                while self._pending_events:
+                    record = self._pending_events.popleft()
+                    try:
+                        self._write(self._events, json.dumps(record, default=str) + "\n")
                         self.events_written += 1
-                except (OSError, TypeError, ValueError):
-                    self.write_errors += 1
+                    except (OSError, TypeError, ValueError):
+                        self.write_errors += 1
+                if self._rows:
+                    values = self._rows.popleft()
+                    try:
+                        if self.before_write is not None:
+                            self.before_write()
+                        self._csv.writerow([_format(v) for v in values])
+                        self.rows_written += 1
+                    except (OSError, TypeError, ValueError):
+                        self.write_errors += 1
+                if time.monotonic() - last_flush >= self.flush_interval_s:
+                    self._flush()
+                    last_flush = time.monotonic()
             if time.monotonic() - last_flush >= self.flush_interval_s:
                 self._flush()
                 last_flush = time.monotonic()
+            if stopping:
+                break
         self._flush()
+        for f in (self._table, self._events):
+            with contextlib.suppress(OSError):
+                f.close()
 
     def _flush(self) -> None:
         for f in (self._table, self._events):
@@ -166,22 +206,28 @@ class FlightLogWriter:
                 self.write_errors += 1
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Write what is queued, flush and close the files (bounded by ``timeout_s``)."""
-        if self._thread.is_alive():
-            with contextlib.suppress(queue.Full):
-                self._queue.put(_STOP, timeout=timeout_s)
+        """Write what is queued, flush and close the files; wait at most ``timeout_s`` (0: do not wait —
+        the writer thread finishes and closes the files by itself)."""
+        self._stopping = True
+        self._wake.set()
+        if timeout_s > 0.0:
             self._thread.join(timeout_s)
-        for f in (self._table, self._events):
-            with contextlib.suppress(OSError):
-                f.close()
+
+    @property
+    def closed(self) -> bool:
+        """Return whether everything queued has been written and the files are closed."""
+        return not self._thread.is_alive()
 
     def stats(self) -> dict[str, int]:
         """Return the writer's counters for ``status``."""
         return {
             "rows_written": self.rows_written,
             "rows_dropped": self.rows_dropped,
-            "queue_depth": self._queue.qsize(),
+            "queue_depth": len(self._rows),
+            "max_queue_depth": self.max_row_depth,
             "events_written": self.events_written,
+            "events_pending": len(self._pending_events),
+            "events_dropped": self.events_dropped,
             "write_errors": self.write_errors,
         }
 
@@ -316,7 +362,7 @@ def write_record(
         writer.row([values[c] for c in COLUMNS])
     for text in events:
         writer.event(float(record.t_s[-1]) if len(record.t_s) else 0.0, text)
-    writer.close()
+    writer.close(timeout_s=300.0)
     return directory
 
 

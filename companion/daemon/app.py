@@ -18,19 +18,19 @@ closes the flight log and ends the group. An unexpected exception in any task en
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import signal
 import sys
 import time
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from companion import __version__, frames
 from companion.channels import DropOldestQueue
@@ -47,7 +47,9 @@ from companion.control.command import AttitudeThrustCommand
 from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock
 from companion.daemon.control_socket import ControlServer
 from companion.daemon.notify import Notifier
+from companion.daemon.preflight import check_paths
 from companion.daemon.store import StateStore
+from companion.daemon.untrusted import load_mission_yaml
 from companion.errors import CompanionError, MissionError
 from companion.estimation import EstimatorHealth, ExtendedKalmanFilter
 from companion.executive import (
@@ -104,12 +106,11 @@ def mission_plan(mission: Mission, route: Route) -> Plan:
 
 
 def plan_mission_text(text: str, base_dir: Path, source: str = "upload") -> tuple[Mission, Route]:
-    """Return a mission given as YAML text and its planned route; MissionError naming what is wrong."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise MissionError(f"{source}: invalid YAML: {getattr(exc, 'problem', exc)}") from None
-    mission = decode_mission(data, source)
+    """Return a mission given as YAML text and its planned route; MissionError naming what is wrong.
+
+    The text comes from an operator over the socket: aliases, deep nesting and oversized text are refused
+    (:mod:`companion.daemon.untrusted`)."""
+    mission = decode_mission(load_mission_yaml(text, source), source)
     if mission.qgc_plan is not None:
         raise MissionError(f"{source}: qgc_plan: upload the imported points (companion mission import)")
     return mission, plan_mission(mission, base_dir)
@@ -137,6 +138,7 @@ class Daemon:
         scenario: str = "",
     ) -> None:
         self.config = config
+        check_paths(config)  # a clear ConfigError now rather than a traceback from the first write
         local = MonotonicClock(spin_window_s=config.daemon.timer_spin_ms / 1000.0)
         self.vehicle_clock = VehicleClock(local=local) if config.daemon.clock == "vehicle" else None
         self.clock: Clock = clock or self.vehicle_clock or local
@@ -168,6 +170,7 @@ class Daemon:
         self.capture_stats: Any = None
         self._requests: asyncio.Queue[Request] = asyncio.Queue(maxsize=8)
         self._requests_dropped = 0
+        self._upload_lock = asyncio.Lock()
         self._request_results: dict[str, str] = {}
         self._stop = asyncio.Event()
         self._started_wall = datetime.now(UTC)
@@ -177,6 +180,9 @@ class Daemon:
         #: When each camera frame was handed to the daemon (by frame sequence number), for the latency split.
         self._delivered: dict[int, float] = {}
         self._last_decision: Decision | None = None
+        #: When the current (or last) route started on the daemon clock: the epoch of camera fault windows.
+        self._route_started_s: float | None = None
+        self.camera_faults: Any = None
         self._server = ControlServer(
             Path(config.daemon.control_socket),
             self._handle,
@@ -229,7 +235,7 @@ class Daemon:
             pass
         finally:
             self.notifier.stopping()
-            self._close_flight_log("daemon stopped")
+            self._close_flight_log("daemon stopped", wait_s=5.0)
             await self._server.close()
             vision_pool.shutdown(wait=False, cancel_futures=True)
             self.store.save_flight(self._flight_record())
@@ -456,11 +462,14 @@ class Daemon:
     # --- flight log ------------------------------------------------------------------------------------
 
     def _on_state_change(self, now: float, previous: FlightState, new: FlightState) -> None:
+        if new is FlightState.ROUTE:
+            self._route_started_s = now
         if new in _LOGGED and self.flight_log is None:
             self._open_flight_log(now)
         elif new not in _LOGGED and self.flight_log is not None:
             self._close_flight_log(f"{previous.value} -> {new.value}")
-        self.store.save_flight(self._flight_record())
+        # Written (and fsync'ed) by the store's thread: the loop never waits for the disk here.
+        self.store.save_flight_soon(self._flight_record())
 
     def _flight_record(self) -> dict[str, Any]:
         return {
@@ -485,12 +494,16 @@ class Daemon:
             "config": to_builtins(self.config),
             "mission_text": self.store.load_mission_text(),
         }
+        delay_s = self.config.daemon.faults.log_write_delay_ms / 1000.0
+        slow_disk = functools.partial(time.sleep, delay_s) if delay_s > 0.0 else None  # fault injection
         try:
             self.flight_log = FlightLogWriter(
                 directory,
                 meta,
                 flush_interval_s=self.config.daemon.log_flush_interval_s,
                 fsync=self.config.daemon.log_fsync,
+                queue_rows=self.config.daemon.log_queue_rows,
+                before_write=slow_disk,
             )
         except OSError as exc:
             self.log.error(
@@ -499,13 +512,14 @@ class Daemon:
             return
         self.log.info("flight log opened", directory=str(directory))
 
-    def _close_flight_log(self, reason: str) -> None:
+    def _close_flight_log(self, reason: str, wait_s: float = 0.0) -> None:
+        """Close the flight log; from the loop without waiting (its thread finishes writing by itself)."""
         log = self.flight_log
         if log is None:
             return
         self.flight_log = None
         log.event(self.clock.now(), f"log closed: {reason}")
-        log.close()
+        log.close(timeout_s=wait_s)
         self.log.info("flight log closed", directory=str(log.directory), **log.stats())
 
     def _log_row(
@@ -602,6 +616,7 @@ class Daemon:
     async def _vision_task(self, pool: ThreadPoolExecutor) -> None:
         from companion.sim.camera import TruePose
         from companion.vision.camera import ThreadedCapture, open_source
+        from companion.vision.faults import FaultyFrameSource
         from companion.vision.pipeline import VisionPipeline
 
         def true_pose() -> TruePose | None:
@@ -612,16 +627,31 @@ class Daemon:
             dt = min(max(now - truth.t_s, 0.0), 0.1)
             return TruePose(now, truth.position_m + truth.velocity_m_s * dt, truth.attitude_wxyz)
 
+        loop = asyncio.get_running_loop()
+
+        def fault_event(text: str) -> None:  # called in the capture thread
+            loop.call_soon_threadsafe(self._camera_fault_event, text)
+
         try:
             pipeline = VisionPipeline.from_config(self.config)
             source = open_source(self.config, self.clock.now, truth=true_pose)
+            if self.config.camera.faults.windows:
+                synthetic = self.config.camera.synthetic
+                source = self.camera_faults = FaultyFrameSource(
+                    source,
+                    self.config.camera.faults,
+                    self.clock.now,
+                    epoch=lambda: self._route_started_s,
+                    dictionary=self.config.vision.dictionary,
+                    levels=(synthetic.black, synthetic.white),
+                    on_event=fault_event,
+                )
         except CompanionError as exc:
             self.log.error("camera unavailable: flying is refused until it works", error=str(exc))
             await self._stop.wait()
             return
         capture = ThreadedCapture(source)
         capture.start()
-        loop = asyncio.get_running_loop()
         try:
             while True:
                 frame = await capture.next()
@@ -644,6 +674,11 @@ class Daemon:
         finally:
             await asyncio.to_thread(capture.stop)
 
+    def _camera_fault_event(self, text: str) -> None:
+        self.log.warning("injected fault", fault=text)
+        if self.flight_log is not None:
+            self.flight_log.event(self.clock.now(), text)
+
     # --- operator requests ---------------------------------------------------------------------------------
 
     async def _handle(self, request: dict[str, Any]) -> dict[str, Any]:
@@ -651,7 +686,12 @@ class Daemon:
         if cmd == "status":
             return {"ok": True, **self.status()}
         if cmd == "start":
-            why = can_start(self.executive)
+            # A plan uploaded a moment ago waits in ``pending`` for the next tick: judge with it loaded.
+            state = self.executive
+            for command in self.pending:
+                if isinstance(command, LoadPlan):
+                    state = replace(state, plan=command.plan)
+            why = can_start(state)
             if why is not None:
                 return {"ok": False, "error": f"start refused: {why}"}
             self.pending.append(Start())
@@ -666,7 +706,11 @@ class Daemon:
             text = request.get("text")
             if not isinstance(text, str):
                 raise TypeError("'text' must be a string holding the mission YAML")
-            mission, route = plan_mission_text(text, self.store.state_dir, str(request.get("name", "upload")))
+            name = str(request.get("name", "upload"))[:200]
+            # Parsing and planning take up to ~1 s for a big mission: in a thread, never on the loop, and
+            # one at a time (a flood of uploads queues here instead of loading every core).
+            async with self._upload_lock:
+                mission, route = await asyncio.to_thread(plan_mission_text, text, self.store.state_dir, name)
             self.store.save_mission(text)
             self.pending.append(LoadPlan(mission_plan(mission, route)))
             return {"ok": True, **self._mission_summary(mission.name, route)}
@@ -698,6 +742,7 @@ class Daemon:
             "attitude_mailbox": {"puts": self.link.attitude.puts, "drops": self.link.attitude.drops},
             "imu_mailbox": {"puts": self.link.imu.puts, "drops": self.link.imu.drops},
             "requests": {"depth": self._requests.qsize(), "drops": self._requests_dropped},
+            "delivered_frames": {"depth": len(self._delivered)},
         }
         if self.capture_stats is not None:
             queues["camera"] = asdict(self.capture_stats)
@@ -725,6 +770,8 @@ class Daemon:
                 "resets": self.estimator_resets,
             },
             "vision": None if self.vision_counters is None else asdict(self.vision_counters),
+            "camera_faults": None if self.camera_faults is None else self.camera_faults.stats(),
+            "control_socket": asdict(self._server.stats),
             "mission": None if plan is None else self._mission_summary(plan.name, plan.route),
             "loop": self.loop_stats.summary(),
             "queues": queues,

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import CompanionError
+from companion.log import get_logger
 
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
@@ -38,6 +39,11 @@ class SocketStats:
     errors: int = 0
     refused_peers: int = 0
     oversized: int = 0
+    #: Connections refused because ``max_connections`` were open, or closed after ``idle_timeout_s``.
+    busy: int = 0
+    idle_closed: int = 0
+    #: Handler failures that are bugs (answered with an error and logged, never raised).
+    internal_errors: int = 0
 
 
 def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
@@ -68,14 +74,22 @@ class ControlServer:
         mode: int = 0o660,
         group: str | None = None,
         max_request_bytes: int = 1 << 20,
+        max_connections: int = 16,
+        idle_timeout_s: float = 30.0,
     ) -> None:
         self.path = path
         self.handler = handler
         self.mode = mode
         self.group = group
         self.max_request_bytes = max_request_bytes
+        #: Open connections at most (each is a file descriptor the flight log may need), and how long a
+        #: connection may wait for its next request line.
+        self.max_connections = max_connections
+        self.idle_timeout_s = idle_timeout_s
         self.stats = SocketStats()
         self._server: asyncio.AbstractServer | None = None
+        self._open = 0
+        self._log = get_logger("control")
 
     def _peer_allowed(self, uid: int, gid: int) -> bool:
         if uid in (0, os.getuid()):
@@ -121,7 +135,12 @@ class ControlServer:
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.stats.connections += 1
+        self._open += 1
         try:
+            if self._open > self.max_connections:
+                self.stats.busy += 1
+                await self._reply(writer, {"ok": False, "error": "busy: too many open connections"})
+                return
             sock = writer.get_extra_info("socket")
             if sock is not None:
                 _, uid, gid = peer_credentials(sock)
@@ -131,7 +150,10 @@ class ControlServer:
                     return
             while True:
                 try:
-                    line = await reader.readuntil(b"\n")
+                    line = await asyncio.wait_for(reader.readuntil(b"\n"), self.idle_timeout_s)
+                except TimeoutError:
+                    self.stats.idle_closed += 1
+                    return
                 except asyncio.IncompleteReadError as exc:
                     if not exc.partial.strip():
                         return
@@ -152,6 +174,7 @@ class ControlServer:
         except (ConnectionError, OSError):
             self.stats.errors += 1
         finally:
+            self._open -= 1
             writer.close()
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
@@ -180,6 +203,12 @@ class ControlServer:
         except (TypeError, ValueError, KeyError) as exc:
             self.stats.errors += 1
             return {"ok": False, "error": f"bad request for {cmd}: {exc}"}
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a bug in a handler: answer, log, keep flying
+            self.stats.internal_errors += 1
+            self._log.exception("control request failed", cmd=cmd)
+            return {"ok": False, "error": f"internal error handling {cmd}: {type(exc).__name__}"}
 
     async def _reply(self, writer: asyncio.StreamWriter, reply: dict[str, Any]) -> None:
         writer.write(json.dumps(reply, default=str).encode("utf-8") + b"\n")

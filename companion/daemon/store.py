@@ -12,6 +12,7 @@ import contextlib
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -44,11 +45,21 @@ def write_atomic(path: Path, text: str, mode: int = 0o640) -> None:
 
 
 class StateStore:
-    """Reads and writes the daemon's files under ``state_dir``."""
+    """Reads and writes the daemon's files under ``state_dir``.
+
+    ``save_flight_soon`` hands the flight record to a writer thread (latest wins): the record is written
+    and fsync'ed off the control loop, which must not wait for an SD card at every state change.
+    """
 
     def __init__(self, state_dir: Path) -> None:
         self.state_dir = state_dir
         state_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._pending: dict[str, Any] | None = None
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.write_errors = 0
+        self.records_written = 0
 
     @property
     def mission_path(self) -> Path:
@@ -67,8 +78,34 @@ class StateStore:
             return None
 
     def save_flight(self, record: dict[str, Any]) -> None:
-        """Record the executive's current state (and log directory) for the next start to read."""
-        write_atomic(self.state_dir / FLIGHT_FILE, json.dumps(record, default=str) + "\n", mode=0o640)
+        """Record the executive's current state (and log directory) for the next start to read, now."""
+        with self._lock:
+            self._pending = None  # this record is newer than any still waiting
+            write_atomic(self.state_dir / FLIGHT_FILE, json.dumps(record, default=str) + "\n", mode=0o640)
+            self.records_written += 1
+
+    def save_flight_soon(self, record: dict[str, Any]) -> None:
+        """Hand the record to the writer thread (never blocks; a newer record replaces an unwritten one)."""
+        self._pending = record
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._writer, name="state-store", daemon=True)
+            self._thread.start()
+        self._wake.set()
+
+    def _writer(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                record, self._pending = self._pending, None
+                if record is None:
+                    continue
+                try:
+                    text = json.dumps(record, default=str) + "\n"
+                    write_atomic(self.state_dir / FLIGHT_FILE, text, mode=0o640)
+                    self.records_written += 1
+                except OSError:
+                    self.write_errors += 1
 
     def load_flight(self) -> dict[str, Any] | None:
         """Return the flight record left by the previous run, or None (missing or unreadable)."""
