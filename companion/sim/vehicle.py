@@ -373,7 +373,15 @@ class SimulatedVehicle:
     def _set_nav(self, state: NavState, reason: str = "") -> None:
         if state is self.nav_state:
             return
-        if state in (NavState.AUTO_LOITER, NavState.POSCTL, NavState.ALTCTL, NavState.AUTO_RTL):
+        # PX4 lands where LAND was commanded (AUTO.LAND holds the position at the switch), not at the last
+        # Hold point: without AUTO_LAND here the vehicle flew back towards its take-off spot while landing.
+        if state in (
+            NavState.AUTO_LOITER,
+            NavState.POSCTL,
+            NavState.ALTCTL,
+            NavState.AUTO_RTL,
+            NavState.AUTO_LAND,
+        ):
             self._hold_ned = self.x[POS].copy()
         self._hold_yaw = float(self.x[8])
         self.nav_state = state
