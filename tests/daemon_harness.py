@@ -65,6 +65,8 @@ class SimRig:
         self.vehicle_port = free_udp_port()
         self.companion_port = free_udp_port()
         self.truth_port = free_udp_port()
+        #: The vehicle's own truth socket, fixed: a restarted vehicle sends from where it did (as SIH does).
+        self.truth_local_port = free_udp_port()
         self.socket = tmp / "run" / "control.sock"
         self.state_dir = tmp / "state"
         self.log_dir = tmp / "logs"
@@ -106,7 +108,7 @@ class SimRig:
             "--sim-set",
             f"truth_remote_port={self.truth_port}",
             "--sim-set",
-            f"truth_port={free_udp_port()}",
+            f"truth_port={self.truth_local_port}",
         ]
         self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -125,6 +127,50 @@ class SimRig:
         self.start_vehicle()
         self.start_daemon()
         return self
+
+    def request(self, payload: dict[str, Any], timeout_s: float = 10.0) -> dict[str, Any]:
+        """Send one request to the daemon's socket in this process (cheaper than the CLI for polling)."""
+        from companion.daemon.control_socket import request
+
+        return request(self.socket, payload, timeout_s)
+
+    def poll(
+        self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
+    ) -> dict[str, Any]:
+        """Return the first status (asked in-process every 0.1 s) for which ``predicate`` holds."""
+        deadline = time.monotonic() + timeout_s
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            if self.socket.exists():
+                try:
+                    last = self.request({"cmd": "status"})
+                    if predicate(last):
+                        return last
+                except Exception:  # the daemon may be starting or restarting
+                    pass
+            assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()[-3000:]
+            time.sleep(0.1)
+        raise AssertionError(
+            f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
+            f"{self.daemon_text()[-3000:]}"
+        )
+
+    def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Upload ``mission``, start it and return the status once the flight has ended."""
+        self.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
+        before = self.request({"cmd": "status"})["flights_completed"]
+        reply = self.request({"cmd": "mission.upload", "text": mission.read_text(), "name": mission.name})
+        assert reply["ok"], reply
+        self.poll(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
+        reply = self.request({"cmd": "start"})
+        assert reply["ok"], reply
+        return self.poll(lambda s: s["flights_completed"] > before, timeout_s, "the flight to end")
+
+    def kill_vehicle(self) -> None:
+        """SIGKILL the vehicle-sim (a crashed or power-cycled autopilot)."""
+        assert self.vehicle is not None
+        self.vehicle.kill()
+        self.vehicle.wait()
 
     def ops(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
         return cli(*args, "--socket", str(self.socket), timeout=timeout)
