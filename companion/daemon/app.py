@@ -91,6 +91,10 @@ _LOGGED = {
 }
 
 
+#: A camera fix younger than this means fixes are arriving (the estimate's sigma is then judged), s.
+_FRESH_FIX_S = 0.5
+
+
 class DaemonStopped(Exception):  # noqa: N818 - a control-flow signal, not an error
     """Raised inside the TaskGroup once shutdown has finished, to cancel the remaining tasks."""
 
@@ -450,13 +454,22 @@ class Daemon:
         return max(self.config.link.imu_rate_hz, 1.0)
 
     def _estimator_ok(self, health: EstimatorHealth | None) -> bool:
-        """Return whether the estimate is fit to fly on (finite, tight enough, fixes not all refused)."""
+        """Return whether the estimate is fit to fly on (finite, tight enough, fixes not all refused).
+
+        "Tight enough" is judged while fixes arrive. During a camera gap the position sigma grows by design
+        (the disturbance states' random walk: ~0.15 m after 1.3 s) and the gap is bounded by
+        ``executive.max_fix_age_s`` instead — judging the sigma there too landed every gap longer than
+        ~1.3 s, whatever max_fix_age_s said.
+        """
         if health is None:
             return False
+        ex = self.config.executive
+        if health.last_fix_age_s <= _FRESH_FIX_S:
+            tight = health.position_sigma_m <= ex.max_position_sigma_m
+        else:
+            tight = health.last_fix_age_s <= ex.max_fix_age_s
         return (
-            health.finite
-            and health.position_sigma_m <= self.config.executive.max_position_sigma_m
-            and health.consecutive_position_rejections < self.config.executive.max_consecutive_rejections
+            health.finite and tight and health.consecutive_position_rejections < ex.max_consecutive_rejections
         )
 
     # --- flight log ------------------------------------------------------------------------------------
