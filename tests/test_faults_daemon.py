@@ -22,7 +22,8 @@ from daemon_harness import SHORT_HOP, SimRig
 from companion.flightlog import read_events, read_table
 from companion.report import make_report
 
-#: A longer mission for the camera fault windows: 2 m east, 1.2 m north at 0.3 m/s (a ~12 s route).
+#: A longer mission for the camera fault windows (a ~12 s route), kept 0.5 m inside the camera's view so
+#: that a drift on prediction does not also put the marker at the image border.
 FAULT_LINE = """\
 version: 1
 name: fault-line
@@ -34,8 +35,8 @@ hold_before_s: 1.0
 hold_after_s: 1.0
 yaw: fixed
 yaw_deg: 0.0
-points: [[0.0, 0.0], [2.0, 0.0], [2.0, 1.2]]
-geofence: {min_x_m: -0.5, max_x_m: 2.5, min_y_m: -0.5, max_y_m: 1.7, min_z_m: 0.2, max_z_m: 2.0}
+points: [[0.0, 0.5], [2.0, 0.5], [2.0, 1.7]]
+geofence: {min_x_m: -0.5, max_x_m: 2.5, min_y_m: -0.5, max_y_m: 2.2, min_z_m: 0.2, max_z_m: 2.0}
 """
 
 
@@ -236,3 +237,153 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
     _, errors_m = _route_errors(_columns(flight))
     assert len(errors_m) > 100 and _rms(errors_m) <= 0.05
     print(f"hostile rig: {closed[-1]['rows_dropped']} rows dropped, route RMS {_rms(errors_m) * 1000:.1f} mm")
+
+
+def _window_rows(cols: dict[str, Any], t0: float, t1: float) -> np.ndarray:
+    """Return a mask of the rows whose time since the route state began is in [t0, t1)."""
+    state = np.array([s == "route" for s in cols["state"]])
+    t = np.asarray(cols["t_s"])
+    start = t[state][0]
+    return np.asarray(state & (t - start >= t0) & (t - start < t1))
+
+
+def _norm(cols: dict[str, Any], a: str, b: str, rows: np.ndarray) -> np.ndarray:
+    d = np.stack([cols[f"{a}_{k}_m"] - cols[f"{b}_{k}_m"] for k in "xyz"], axis=1)[rows]
+    return np.asarray(np.linalg.norm(d[np.all(np.isfinite(d), axis=1)], axis=1))
+
+
+#: The camera faults of one flight, in seconds after the route state begins (its moving part is 1-12.3 s).
+CAMERA_WINDOWS = [
+    {"kind": "false_marker", "start_s": 1.2, "duration_s": 0.8, "marker_id": 7},
+    {"kind": "dropout", "start_s": 2.0, "duration_s": 2.0},
+    {"kind": "freeze", "start_s": 6.0, "duration_s": 1.0},
+    {"kind": "false_marker", "start_s": 7.6, "duration_s": 0.5, "marker_id": 0},
+    {"kind": "half_out_of_view", "start_s": 8.6, "duration_s": 1.0},
+    {
+        "kind": "false_marker",
+        "start_s": 8.9,
+        "duration_s": 0.3,
+        "marker_id": 0,
+        "position_px": [420.0, 120.0],
+    },
+]
+
+
+def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on_prediction(
+    make_rig: Any, tmp_path: Path
+) -> None:
+    mission = tmp_path / "fault-line.yaml"
+    mission.write_text(FAULT_LINE)
+    rig = make_rig(camera={"faults": {"relative_to": "route", "windows": CAMERA_WINDOWS}})
+    status = rig.fly(mission)
+    assert status["last_outcome"] == "route complete", _story(rig)
+    flight = rig.flight_dirs()[-1]
+    cols = _columns(flight)
+    age = np.asarray(cols["fix_age_s"])
+    report: list[str] = []
+
+    def window(t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows = _window_rows(cols, t0, t1)
+        return age[rows], _norm(cols, "true", "ref", rows), _norm(cols, "est", "true", rows)
+
+    # A stray marker (id 7): ignored, fixes keep coming at the camera's rate.
+    a, track, est = window(1.3, 2.0)
+    assert np.percentile(a, 90) < 0.15 and _rms(track) < 0.04
+    # 2 s without any frame (under max_fix_age_s 2.5): flown on prediction (dead reckoning drifts ~0.2 m),
+    # then the first fixes are accepted at once and the vehicle is back on the route within a second.
+    a, track, est = window(2.0, 4.0)
+    assert a.max() > 1.8, "the dropout really starved the estimator"
+    assert float(np.percentile(track, 95)) < 0.30 and float(np.percentile(est, 95)) < 0.30
+    report.append(f"dropout 2 s: drift p95 {np.percentile(est, 95) * 1000:.0f} mm")
+    a, track, est = window(4.3, 5.0)
+    assert np.percentile(a, 90) < 0.15 and float(np.percentile(est, 95)) < 0.03, "the estimate recovered"
+    a, track, est = window(5.3, 6.0)
+    assert float(np.percentile(track, 95)) < 0.06, "back on the route"
+    # A frozen camera (the same image, fresh timestamps): refused, flown on prediction like a dropout.
+    a, track, est = window(6.2, 7.0)
+    assert a.max() > 0.7 and float(np.percentile(est, 95)) < 0.12
+    report.append(f"freeze 1 s: est p95 {np.percentile(est, 95) * 1000:.0f} mm")
+    # A twin of the vehicle's marker in view: both refused (fixes stop), flown on prediction.
+    a, track, est = window(7.6, 8.1)
+    assert a.max() > 0.4 and float(np.percentile(est, 95)) < 0.12
+    # The marker cut by the image border: no fix (never a wrong one) ...
+    a, track, est = window(8.65, 8.9)
+    assert a.min() > 0.05 and float(np.percentile(est, 95)) < 0.12
+    # ... while a lone decoy offers positions ~1 m off: the EKF's gate refuses them, the estimate holds.
+    a, track, est = window(8.9, 9.6)
+    assert float(np.percentile(est, 95)) < 0.12 and float(np.percentile(track, 95)) < 0.15
+    offered = _norm(cols, "fix", "true", _window_rows(cols, 8.95, 9.2))
+    assert float(np.median(offered)) > 0.3, "the decoy really offered wrong positions"
+    report.append(f"cut marker + decoy: est p95 {np.percentile(est, 95) * 1000:.0f} mm")
+    vision = status["vision"]
+    assert (
+        vision["frozen"] >= 15
+        and vision["duplicate_id"] >= 8
+        and vision["no_marker"] + vision["at_border"] >= 10
+    )
+    faults = status["camera_faults"]
+    assert faults["dropped"] >= 35 and faults["frozen"] >= 15 and faults["false_markers"] >= 30
+    events = _events(flight)
+    assert sum(e.startswith("camera fault") for e in events) == 2 * len(CAMERA_WINDOWS)
+    a, track, est = window(10.8, 12.3)
+    assert float(np.percentile(track, 95)) < 0.03, "the end of the route is flown as without faults"
+    print("camera faults:", "; ".join(report))
+
+
+def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_prediction(
+    make_rig: Any,
+) -> None:
+    windows = [{"kind": "dropout", "start_s": 2.5, "duration_s": 2.0}]
+    rig = make_rig(camera={"faults": {"windows": windows}}, executive={"max_fix_age_s": 1.0})
+    status = rig.fly(SHORT_HOP)
+    assert status["last_outcome"].startswith("failsafe (no camera fix for 1."), _story(rig)
+    assert status["last_outcome"].endswith(": land") and status["link"]["armed"] is False
+    flight = rig.flight_dirs()[-1]
+    cols = _columns(flight)
+    # Until the fix was 1 s old the route was flown on prediction, streaming setpoints...
+    rows = _window_rows(cols, 2.6, 3.45)
+    assert (
+        np.all(np.asarray(cols["stream"])[rows] == 1)
+        and float(np.max(np.asarray(cols["fix_age_s"])[rows])) > 0.8
+    )
+    assert float(np.percentile(_norm(cols, "true", "ref", rows), 95)) < 0.15
+    # ... then the failsafe asked PX4 to land (1 s after the last fix), and nothing asked for OFFBOARD again.
+    transitions = [(e["t_s"], e["event"]) for e in read_events(flight / "events.jsonl")]
+    start = next(t for t, e in transitions if e.endswith("at the route's start"))
+    failsafe = next(t for t, e in transitions if "failsafe (no camera fix" in e)
+    assert 0.9 <= failsafe - (start + 2.5) <= 1.4, failsafe - start
+    after = [e for t, e in transitions if t > failsafe and e.startswith("request")]
+    assert after and all(e.startswith("request land") for e in after), after
+    assert any(e.endswith("landed and disarmed") for _, e in transitions)
+
+
+def test_that_a_vehicle_restarted_mid_flight_is_handed_over_and_never_re_engaged(make_rig: Any) -> None:
+    rig = make_rig()
+    rig.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
+    assert rig.request({"cmd": "mission.upload", "text": SHORT_HOP.read_text()})["ok"]
+    assert rig.request({"cmd": "start"})["ok"]
+    rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
+    rig.kill_vehicle()  # the autopilot crashes (or is power-cycled) mid-route
+    killed = len(rig.events())
+    lost = rig.poll(lambda s: not s["link"]["ok"], 10.0, "the link loss to be seen")
+    assert lost["state"] == "failsafe" and "link lost" in lost["reason"], lost["reason"]
+    sent = lost["link"]["counters"]["setpoints_sent"]
+    time.sleep(1.0)
+    assert rig.request({"cmd": "status"})["link"]["counters"]["setpoints_sent"] == sent, "no stale setpoints"
+
+    rig.start_vehicle()  # it comes back: disarmed on the ground, as a rebooted PX4
+    back = rig.poll(lambda s: s["link"]["ok"], 30.0, "the link to come back")
+    settled = rig.poll(
+        lambda s: s["state"] in ("ready", "wait_estimator", "done"), 30.0, "the daemon to settle"
+    )
+    assert settled["last_outcome"].startswith("link lost"), settled["last_outcome"]
+    time.sleep(3.0)
+    final = rig.request({"cmd": "status"})
+    assert final["state"] in ("ready", "wait_estimator", "done") and final["link"]["ok"]
+    assert final["link"]["mode"] != "OFFBOARD" and final["link"]["armed"] is False
+    assert final["link"]["counters"]["setpoints_sent"] == sent, "nothing streamed after the restart"
+    after = rig.events()[killed:]
+    assert not [e for e in after if e.get("event") == "autopilot request"], "no arm/OFFBOARD/LAND by itself"
+    assert back["link"]["counters"]["link_losses"] >= 1
+    events = _events(rig.flight_dirs()[-1])
+    assert any("link lost" in e for e in events) and events[-1].startswith("log closed")
