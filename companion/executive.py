@@ -37,6 +37,8 @@ FloatArray = npt.NDArray[np.float64]
 #: PX4 mode names the executive compares against (as the link reports them).
 MODE_OFFBOARD = "OFFBOARD"
 MODE_LAND = "AUTO.LAND"
+#: PX4 modes in which it refuses to arm (commander's mode_req_prevent_arming), as the link names them.
+MODES_PREVENTING_ARMING = frozenset({MODE_LAND, "AUTO.RTL"})
 #: The reason logged when a route has been flown to its end (``report`` counts such a flight as completed).
 ROUTE_COMPLETE = "route complete"
 
@@ -405,7 +407,12 @@ def step(
             stream = False
         elif params.engage is EngageMode.AUTO:
             if t - s.since_s >= params.prestream_s:
-                request(Request.ARM if not obs.armed else Request.OFFBOARD)
+                # PX4 refuses to arm in Land/Return (mode_req_prevent_arming), where the last flight left
+                # it: switch to OFFBOARD first (accepted disarmed while setpoints stream), then arm.
+                if obs.armed or obs.vehicle_mode in MODES_PREVENTING_ARMING:
+                    request(Request.OFFBOARD)
+                else:
+                    request(Request.ARM)
             if t - s.since_s > params.engage_timeout_s:
                 go(
                     FlightState.READY,
