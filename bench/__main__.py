@@ -12,7 +12,9 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop"]
+GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "soak"]
+#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30).
+OPT_IN = {"soak"}
 
 
 def machine() -> dict[str, Any]:
@@ -44,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as one JSON object")
     args = parser.parse_args(argv)
     figures: dict[str, Any] = {"machine": machine()}
-    for name in args.only or GROUPS:
+    for name in args.only or [g for g in GROUPS if g not in OPT_IN]:
         t0 = time.perf_counter()
         module = importlib.import_module(f"bench.{name}")
         group: dict[str, float] = module.run()

@@ -411,3 +411,33 @@ def test_that_px4_heartbeats_from_a_stranger_cannot_take_over_the_link() -> None
 
     foreign, taken_over = asyncio.run(main())
     assert foreign == 10 and not taken_over
+
+
+def test_that_a_second_auto_flight_switches_to_offboard_before_arming_where_px4_refuses_to_arm() -> None:
+    from companion.executive import (
+        EngageMode,
+        ExecutiveParams,
+        ExecutiveState,
+        FlightState,
+        Observation,
+        Plan,
+        Request,
+        step,
+    )
+    from companion.planning.reference import HoverReference
+
+    params = ExecutiveParams(engage=EngageMode.AUTO)
+    plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 5.0, 0.0))
+    state = ExecutiveState(flight=FlightState.ENGAGING, since_s=0.0, plan=plan, flying=plan)
+
+    def obs(mode: str, armed: bool) -> Observation:
+        return Observation(2.0, True, mode, armed, True, True, 0.02, np.zeros(3))
+
+    # The last flight ended in AUTO.LAND: PX4 will not arm there, so OFFBOARD comes first ...
+    _, decision = step(state, obs("AUTO.LAND", False), (), params)
+    assert decision.requests == (Request.OFFBOARD,)
+    # ... and once in OFFBOARD (disarmed, setpoints streaming) it arms; from Hold it arms first as before.
+    _, decision = step(state, obs("OFFBOARD", False), (), params)
+    assert decision.requests == (Request.ARM,)
+    _, decision = step(state, obs("AUTO.LOITER", False), (), params)
+    assert decision.requests == (Request.ARM,)
