@@ -255,3 +255,37 @@ def test_that_no_module_uses_a_shell_eval_or_pickle() -> None:
             if not m.group(2).startswith(("[", "self.args", "args")):
                 hits.append(f"{path.relative_to(ROOT)}: subprocess with {m.group(2)}")
     assert not hits, "\n".join(hits)
+
+
+def test_that_connections_are_bounded_and_idle_ones_are_closed(tmp_path: Path) -> None:
+    import socket as socket_module
+
+    path = tmp_path / "c.sock"
+
+    def clients() -> tuple[bytes, bytes, bytes]:
+        idle = []
+        for _ in range(2):
+            s = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_STREAM)
+            s.settimeout(5.0)
+            s.connect(str(path))
+            idle.append(s)
+        extra = socket_module.socket(socket_module.AF_UNIX, socket_module.SOCK_STREAM)
+        extra.settimeout(5.0)
+        extra.connect(str(path))
+        busy = extra.recv(4096)  # answered and closed at once: too many open
+        closed = [s.recv(4096) for s in idle]  # b"": the server gave up on them after the idle timeout
+        for s in [*idle, extra]:
+            s.close()
+        return busy, closed[0], closed[1]
+
+    async def main() -> tuple[tuple[bytes, bytes, bytes], Any]:
+        server = ControlServer(path, _echo, max_connections=2, idle_timeout_s=0.3)
+        await server.start()
+        try:
+            return await asyncio.to_thread(clients), server.stats
+        finally:
+            await server.close()
+
+    (busy, first, second), stats = asyncio.run(main())
+    assert json.loads(busy) == {"ok": False, "error": "busy: too many open connections"}
+    assert first == second == b"" and stats.busy == 1 and stats.idle_closed == 2

@@ -724,7 +724,7 @@ class Daemon:
             # one at a time (a flood of uploads queues here instead of loading every core).
             async with self._upload_lock:
                 mission, route = await asyncio.to_thread(plan_mission_text, text, self.store.state_dir, name)
-            self.store.save_mission(text)
+                await asyncio.to_thread(self.store.save_mission, text)  # fsync'ed: off the loop too
             self.pending.append(LoadPlan(mission_plan(mission, route)))
             return {"ok": True, **self._mission_summary(mission.name, route)}
         if cmd == "mission.show":
