@@ -232,7 +232,7 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
     flown = [t for t in transitions if t and ("engaged" in t or "route complete" in t or "landed" in t)]
     assert flown and all(t in events for t in flown), (flown, events)
     assert events[-1].startswith("log closed")
-    closed = [e for e in rig.events() if e.get("event") == "flight log closed"]
+    closed = [e for e in rig.events() if e.get("event") == "flight log closing"]
     assert closed and closed[-1]["rows_dropped"] > 0, "the slow disk must have cost rows (counted)"
     _, errors_m = _route_errors(_columns(flight))
     assert len(errors_m) > 100 and _rms(errors_m) <= 0.05

@@ -533,7 +533,8 @@ class Daemon:
         self.flight_log = None
         log.event(self.clock.now(), f"log closed: {reason}")
         log.close(timeout_s=wait_s)
-        self.log.info("flight log closed", directory=str(log.directory), **log.stats())
+        # A snapshot: rows and events still queued here are written by the log's thread before it closes.
+        self.log.info("flight log closing", directory=str(log.directory), **log.stats())
 
     def _log_row(
         self,
