@@ -54,6 +54,30 @@ class Notify:
         self.sock.close()
 
 
+def exchange(path: Path, data: bytes, timeout_s: float = 10.0) -> bytes:
+    """Return everything a control socket answers to ``data`` sent on one connection, then half-closed."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout_s)
+        s.connect(str(path))
+        try:
+            s.sendall(data)
+            s.shutdown(socket.SHUT_WR)
+        except OSError:  # the server may close an oversized request before reading it all
+            pass
+        buf = b""
+        try:
+            while chunk := s.recv(65536):
+                buf += chunk
+        except OSError:
+            pass
+    return buf
+
+
+def replies(path: Path, data: bytes, timeout_s: float = 10.0) -> list[dict[str, Any]]:
+    """Return the JSON replies of a control socket to ``data`` (see :func:`exchange`)."""
+    return [json.loads(line) for line in exchange(path, data, timeout_s).splitlines() if line.strip()]
+
+
 class SimRig:
     """vehicle-sim + companion run, wired on free loopback ports, in ``tmp``."""
 
@@ -138,18 +162,28 @@ class SimRig:
         self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
     ) -> dict[str, Any]:
         """Return the first status (asked in-process every 0.1 s) for which ``predicate`` holds."""
+        return self._until(predicate, timeout_s, what, lambda: self.request({"cmd": "status"}), 0.1)
+
+    def _until(
+        self,
+        predicate: Callable[[dict[str, Any]], bool],
+        timeout_s: float,
+        what: str,
+        ask: Callable[[], dict[str, Any]],
+        period_s: float,
+    ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
             if self.socket.exists():
                 try:
-                    last = self.request({"cmd": "status"})
+                    last = ask()
                     if predicate(last):
                         return last
                 except Exception:  # the daemon may be starting or restarting
                     pass
             assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()[-3000:]
-            time.sleep(0.1)
+            time.sleep(period_s)
         raise AssertionError(
             f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
             f"{self.daemon_text()[-3000:]}"
@@ -184,22 +218,8 @@ class SimRig:
     def wait_for(
         self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
     ) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
-        last: dict[str, Any] = {}
-        while time.monotonic() < deadline:
-            if self.socket.exists():
-                try:
-                    last = self.status()
-                    if predicate(last):
-                        return last
-                except (AssertionError, json.JSONDecodeError):
-                    pass
-            assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()
-            time.sleep(0.2)
-        raise AssertionError(
-            f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
-            f"{self.daemon_text()[-3000:]}"
-        )
+        """Return the first status (asked through the CLI, as an operator does) where ``predicate`` holds."""
+        return self._until(predicate, timeout_s, what, self.status, 0.2)
 
     def daemon_text(self) -> str:
         return self.daemon_log.read_text(errors="replace") if self.daemon_log.exists() else ""

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from daemon_harness import replies as raw
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -29,18 +30,6 @@ async def echo(req: dict[str, Any]) -> dict[str, Any]:
     if req["cmd"] == "mission.upload" and not isinstance(req.get("text"), str):
         raise TypeError("'text' must be a string")
     return {"ok": True, "cmd": req["cmd"]}
-
-
-def raw(path: Path, data: bytes) -> list[dict[str, Any]]:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(5)
-        s.connect(str(path))
-        s.sendall(data)
-        s.shutdown(socket.SHUT_WR)
-        buf = b""
-        while chunk := s.recv(65536):
-            buf += chunk
-    return [json.loads(line) for line in buf.splitlines() if line.strip()]
 
 
 def serve_and(path: Path, fn: Any, **kw: Any) -> Any:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from daemon_harness import SHORT_HOP, SimRig
+from daemon_harness import SHORT_HOP, SimRig, exchange
 
 from companion.flightlog import read_events, read_table
 from companion.report import make_report
@@ -147,31 +147,15 @@ def _control_socket_garbage(rng: np.random.Generator) -> list[bytes]:
     return lines
 
 
-def _send_line(path: Path, line: bytes) -> bytes:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(10.0)
-        s.connect(str(path))
-        try:
-            s.sendall(line)
-            s.shutdown(socket.SHUT_WR)
-        except OSError:  # the daemon may close an oversized request before reading it all
-            pass
-        buf = b""
-        try:
-            while chunk := s.recv(65536):
-                buf += chunk
-        except OSError:
-            pass
-    return buf
-
-
-def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_leave_the_flight_flown(
+def test_that_bursts_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_leave_the_flight_flown(
     make_rig: Any,
 ) -> None:
     faults = {
         "enabled": True,
         "seed": 5,
         "loss": 0.01,
+        "burst_per_s": 0.5,  # ~7 radio fades of 200 ms per direction over the flight
+        "burst_ms": 200.0,
         "jitter_ms": 5.0,
         "duplicate": 0.03,
         "reorder": 0.03,
@@ -188,7 +172,7 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
 
     # Hostile input while flying: the control socket, and datagrams from strangers on both UDP ports.
     rng = np.random.default_rng(11)
-    replies = [_send_line(rig.socket, line) for line in _control_socket_garbage(rng)]
+    replies = [exchange(rig.socket, line) for line in _control_socket_garbage(rng)]
     answered = [json.loads(r.splitlines()[0]) for r in replies if r.strip()]
     # Every line got an answer: a clear error, or (for the one well-formed status with extra keys) a status.
     assert all((a.get("ok") is False and a.get("error")) or "state" in a for a in answered), answered
@@ -209,6 +193,8 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
     assert status["last_outcome"] == "route complete", _story(rig)
     counters = status["link"]["counters"]
     for name in (
+        "rx_bursts",
+        "tx_bursts",
         "rx_duplicated",
         "rx_reordered",
         "rx_corrupted",

@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import socket
 import string
 from pathlib import Path
 from typing import Any
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from daemon_harness import replies
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -201,17 +201,6 @@ def test_that_the_running_daemons_socket_answers_every_fuzzed_request_and_keeps_
     daemon = _daemon(tmp_path)
     path = daemon._server.path
 
-    def one(payload: bytes) -> list[dict[str, Any]]:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(10.0)
-            s.connect(str(path))
-            s.sendall(payload)
-            s.shutdown(socket.SHUT_WR)
-            buf = b""
-            while chunk := s.recv(65536):
-                buf += chunk
-        return [json.loads(line) for line in buf.splitlines() if line.strip()]
-
     seen: list[dict[str, Any]] = []
 
     def one_line(data: bytes) -> bytes:
@@ -220,12 +209,12 @@ def test_that_the_running_daemons_socket_answers_every_fuzzed_request_and_keeps_
     @settings(max_examples=150, deadline=None)
     @given(st.one_of(requests.map(lambda r: json.dumps(r).encode()), st.binary(max_size=300).map(one_line)))
     def fuzz(payload: bytes) -> None:
-        replies = one(payload + b"\n")
-        assert len(replies) == 1 and isinstance(replies[0].get("ok"), bool), replies
-        if not replies[0]["ok"]:
-            assert isinstance(replies[0].get("error"), str) and replies[0]["error"]
-        seen.append(replies[0])
-        status = one(b'{"cmd": "status"}\n')[0]
+        answers = replies(path, payload + b"\n")
+        assert len(answers) == 1 and isinstance(answers[0].get("ok"), bool), answers
+        if not answers[0]["ok"]:
+            assert isinstance(answers[0].get("error"), str) and answers[0]["error"]
+        seen.append(answers[0])
+        status = replies(path, b'{"cmd": "status"}\n')[0]
         assert status["ok"] is True and status["state"] == "wait_link"
 
     async def main() -> None:
