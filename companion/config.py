@@ -170,6 +170,9 @@ class ExecutiveConfig(Section, frozen=True):
     max_position_sigma_m: Positive = 0.15
     #: ... or after this many camera fixes in a row refused by the gate.
     max_consecutive_rejections: Annotated[int, msgspec.Meta(ge=1)] = 10
+    #: The position sigma must stay above max_position_sigma_m this long before it counts, s (a blip between
+    #: two slow fixes on the ground, 4 m from the camera, must not abort a start).
+    sigma_grace_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3
     geofence: GeofenceConfig | None = None
     geofence_margin_m: NonNegative = 0.5
     land_confirm_timeout_s: Positive = 5.0
@@ -377,6 +380,9 @@ class EstimatorConfig(Section, frozen=True):
     body_rate_sigma_rad_s: Positive = 0.01
     #: Mahalanobis gate in the paper's sigma units (3.5): the chi-square quantile of the same tail mass.
     gate_sigma: Positive = 3.5
+    #: After this many autopilot attitude samples in a row refused by the gate, the next is fused ungated
+    #: with the attitude covariance opened (the model lost the vehicle: setpoints lost on the link); 0: never.
+    attitude_reset_after: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
     #: How old a measurement may be and still be applied at its own time, s.
     history_s: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.3
     #: Longest single prediction step, s.
@@ -662,6 +668,7 @@ def ekf_settings(config: Config) -> EkfSettings:
         ),
         disturbance_states=e.disturbance_states,
         gate_sigma=e.gate_sigma,
+        attitude_reset_after=e.attitude_reset_after,
         history_s=e.history_s,
         max_step_s=e.max_predict_step_s,
         uncontrolled_noise=ProcessNoise(

@@ -120,6 +120,8 @@ class Observation:
     #: Estimated position (ENU, m) and yaw (rad); None before the estimator has one.
     position_m: FloatArray | None
     yaw_rad: float = 0.0
+    #: Why the estimator is not ok (for the transition's reason), e.g. "position sigma 0.21 m > 0.15".
+    estimator_problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -251,6 +253,13 @@ def _takeoff(obs: Observation, plan: Plan, params: ExecutiveParams) -> Reference
     return ReferenceSequence((climb, move))
 
 
+def _with_problem(text: str, obs: Observation) -> str:
+    """Return ``text`` with the estimator's problem in parentheses when the daemon named one."""
+    if obs.estimator_problem and obs.estimator_ok is False:
+        return f"{text} ({obs.estimator_problem})"
+    return text
+
+
 def _outside_fence(p: FloatArray, plan: Plan | None, params: ExecutiveParams) -> str | None:
     """Return a description of the breach, or None when inside every fence (with margin)."""
     boxes = [(params.geofence_min_m, params.geofence_max_m)]
@@ -373,7 +382,7 @@ def step(
         elif obs.fix_age_s > params.max_fix_age_s:
             failsafe(f"no camera fix for {obs.fix_age_s:.1f} s")
         elif not obs.estimator_ok:
-            failsafe("estimator unhealthy")
+            failsafe(_with_problem("estimator unhealthy", obs))
         elif obs.position_m is not None and (breach := _outside_fence(obs.position_m, s.flying, params)):
             failsafe(breach)
 
@@ -388,7 +397,7 @@ def step(
             go(FlightState.READY, "estimator ready")
     elif f in (FlightState.READY, FlightState.DONE):
         if not obs.estimator_ok or obs.position_m is None:
-            go(FlightState.WAIT_ESTIMATOR, "estimator not ready")
+            go(FlightState.WAIT_ESTIMATOR, _with_problem("estimator not ready", obs))
     elif f is FlightState.ENGAGING:
         stream = True
         if obs.position_m is not None:
@@ -403,7 +412,7 @@ def step(
             )
             reset = True
         elif not obs.estimator_ok or obs.position_m is None:
-            go(FlightState.READY, "estimator not ready", reference=None)
+            go(FlightState.READY, _with_problem("estimator not ready", obs), reference=None)
             stream = False
         elif params.engage is EngageMode.AUTO:
             if t - s.since_s >= params.prestream_s:

@@ -93,6 +93,8 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
   attitude_sigma_deg: 0.5     # autopilot attitude noise the filter assumes, deg (ATTITUDE carries no covariance)
   body_rate_sigma_rad_s: 0.01 # autopilot body-rate noise the filter assumes, rad/s
   gate_sigma: 3.5             # Mahalanobis gate, paper's sigma units: chi-square quantile of the same tail (17.8 for 3-D)
+  attitude_reset_after: 3     # after this many attitude samples in a row refused by the gate, fuse the next ungated with the
+                              #   attitude covariance opened (setpoints lost on the link make the model lose the vehicle); 0: never
   history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
   max_predict_step_s: 0.02    # longest single prediction step, s
 
@@ -136,6 +138,7 @@ executive:                    # the mission state machine (companion/executive.p
   max_fix_age_s: 2.5          # failsafe when the last camera fix is older, s (shorter gaps are flown on prediction)
   max_position_sigma_m: 0.15  # the estimate is unfit to fly on beyond this position sigma (largest axis), m
   max_consecutive_rejections: 10   # ... or after this many camera fixes in a row refused by the gate
+  sigma_grace_s: 0.3          # the position sigma must stay above max_position_sigma_m this long before it counts, s
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
   land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s

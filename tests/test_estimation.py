@@ -514,3 +514,36 @@ def test_that_an_input_marked_unknown_is_propagated_with_the_uncontrolled_proces
     q_known, q_free = SETTINGS.noise.acceleration_psd, SETTINGS.uncontrolled_noise.acceleration_psd
     assert grown[False] - grown[True] == pytest.approx(q_free - q_known, rel=0.02)
     assert grown[False] > 10.0 * grown[True]
+
+
+def test_that_a_run_of_refused_attitude_samples_re_locks_the_filter_onto_the_autopilots_attitude() -> None:
+    # A converged filter is told that a 35-degree pitch command acts for 0.2 s; the vehicle never got it (the
+    # setpoints were lost on the way to PX4) and reports level flight throughout. The gate refuses the first
+    # samples; without the reset it refuses them for good and keeps following the command it believes in.
+    from dataclasses import replace
+
+    final = {}
+    for after in (0, 3):
+        x0 = np.zeros(15)
+        x0[2] = 1.0
+        f = ExtendedKalmanFilter(replace(SETTINGS, attitude_reset_after=after), 0.0, x0, P0, HOVER_U)
+        outcomes = []
+        for k in range(1, 151):
+            t = k * 0.01
+            if k == 100:
+                f.set_input(t, [HOVER_U[0], 0.0, math.radians(35.0), 0.0])
+            if k == 120:
+                f.set_input(t, HOVER_U)
+            f.predict(t)
+            if k % 2 == 0:  # 50 Hz attitude samples: level, still
+                outcomes.append(f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT))
+        final[after] = (outcomes, f.x[7], f.health())
+    locked, pitch_locked, health_locked = final[0]
+    assert locked[-20:] == [Outcome.REJECTED_GATE] * 20 and pitch_locked > math.radians(10.0)
+    assert health_locked.attitude_resets == 0
+    relocked, pitch, health = final[3]
+    first = relocked.index(Outcome.REJECTED_GATE)
+    # Three refusals in a row, then the next sample is fused and the filter follows the autopilot again.
+    assert relocked[first : first + 4] == [Outcome.REJECTED_GATE] * 3 + [Outcome.ACCEPTED]
+    assert relocked[-10:] == [Outcome.ACCEPTED] * 10 and abs(pitch) < math.radians(0.5)
+    assert health.attitude_resets >= 1

@@ -74,6 +74,7 @@ class Harness:
     t: float = 0.0
     link_ok: bool = True
     estimator_ok: bool = True
+    estimator_problem: str = ""
     fix_age_s: float = 0.05
     log: list[Decision] = field(default_factory=list)
 
@@ -87,6 +88,7 @@ class Harness:
             estimator_ok=self.estimator_ok,
             fix_age_s=self.fix_age_s,
             position_m=self.vehicle.position.copy(),
+            estimator_problem=self.estimator_problem,
         )
         self.state, d = step(self.state, obs, tuple(commands), self.params)
         self.vehicle.t = self.t
@@ -201,7 +203,7 @@ def test_that_each_failsafe_ends_the_flight_with_the_configured_action(
     if fault == "fix":
         h.fix_age_s = 3.0
     elif fault == "estimator":
-        h.estimator_ok = False
+        h.estimator_ok, h.estimator_problem = False, "position sigma 0.200 m > 0.15"
     elif fault == "geofence":
         h.vehicle.position = np.array([5.0, 0.0, 1.0])
     else:
@@ -209,6 +211,8 @@ def test_that_each_failsafe_ends_the_flight_with_the_configured_action(
     d = h.tick(*commands)
     assert d.state is expected
     assert any("failsafe" in e for e in d.events)
+    if fault == "estimator":  # the reason names what is wrong with the estimate
+        assert any("estimator unhealthy (position sigma 0.200 m > 0.15)" in e for e in d.events), d.events
     if expected is FlightState.FAILSAFE:
         assert not d.stream
     else:

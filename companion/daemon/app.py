@@ -161,6 +161,7 @@ class Daemon:
         self.hte_on = config.control.hover_thrust_estimator.enabled
         self.ekf: ExtendedKalmanFilter | None = None
         self.estimator_resets = 0
+        self._sigma_high_since: float | None = None
         self.R_attitude = attitude_measurement_covariance(config)
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
         self.pending: list[Command] = []
@@ -307,7 +308,8 @@ class Daemon:
             vehicle_mode=status.mode_name if status.connected else None,
             armed=status.armed,
             landed=landed,
-            estimator_ok=self._estimator_ok(health),
+            estimator_ok=not (problem := self._estimator_problem(health)),
+            estimator_problem=problem,
             fix_age_s=health.last_fix_age_s if health is not None else math.inf,
             position_m=None if state is None else state.position_m,
             yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
@@ -454,23 +456,38 @@ class Daemon:
         return max(self.config.link.imu_rate_hz, 1.0)
 
     def _estimator_ok(self, health: EstimatorHealth | None) -> bool:
-        """Return whether the estimate is fit to fly on (finite, tight enough, fixes not all refused).
+        """Return whether the estimate is fit to fly on (see :meth:`_estimator_problem`)."""
+        return not self._estimator_problem(health)
 
-        "Tight enough" is judged while fixes arrive. During a camera gap the position sigma grows by design
+    def _estimator_problem(self, health: EstimatorHealth | None) -> str:
+        """Return why the estimate is unfit to fly on ("" when it is fit: finite, tight enough, fixes not
+        all refused).
+
+        "Tight enough" is judged while fixes arrive, and only a sigma that stays high for
+        ``executive.sigma_grace_s`` counts. During a camera gap the position sigma grows by design
         (the disturbance states' random walk: ~0.15 m after 1.3 s) and the gap is bounded by
         ``executive.max_fix_age_s`` instead — judging the sigma there too landed every gap longer than
         ~1.3 s, whatever max_fix_age_s said.
         """
         if health is None:
-            return False
+            return "no estimate yet"
         ex = self.config.executive
-        if health.last_fix_age_s <= _FRESH_FIX_S:
-            tight = health.position_sigma_m <= ex.max_position_sigma_m
+        if not health.finite:
+            return "not finite"
+        fresh = health.last_fix_age_s <= _FRESH_FIX_S
+        if fresh and health.position_sigma_m > ex.max_position_sigma_m:
+            # Counted from the filter's own time, so asking twice in one tick (status) changes nothing.
+            if self._sigma_high_since is None:
+                self._sigma_high_since = health.t_s
+            if health.t_s - self._sigma_high_since >= ex.sigma_grace_s:
+                return f"position sigma {health.position_sigma_m:.3f} m > {ex.max_position_sigma_m:g}"
         else:
-            tight = health.last_fix_age_s <= ex.max_fix_age_s
-        return (
-            health.finite and tight and health.consecutive_position_rejections < ex.max_consecutive_rejections
-        )
+            self._sigma_high_since = None
+        if not fresh and health.last_fix_age_s > ex.max_fix_age_s:
+            return f"no fix for {health.last_fix_age_s:.1f} s"
+        if health.consecutive_position_rejections >= ex.max_consecutive_rejections:
+            return f"{health.consecutive_position_rejections} fixes in a row refused by the gate"
+        return ""
 
     # --- flight log ------------------------------------------------------------------------------------
 
@@ -777,6 +794,7 @@ class Daemon:
             },
             "estimator": {
                 "ok": self._estimator_ok(health),
+                "problem": self._estimator_problem(health),
                 "fix_age_s": None if health is None else round(health.last_fix_age_s, 3),
                 "health": None if health is None else {k: v for k, v in asdict(health).items()},
                 "hover_thrust": self.hover.hover_thrust,

@@ -174,6 +174,14 @@ class EkfSettings:
     #: Process noise while the input is not ours (the pilot or PX4 flies: accelerations the model cannot
     #: know); None: the same as ``noise``.
     uncontrolled_noise: ProcessNoise | None = None
+    #: After this many attitude samples in a row refused by the gate, the next one is fused whatever its
+    #: NIS, with the attitude states' covariance opened first (0: never). The autopilot's attitude is its
+    #: own estimate, not an outlier-prone sensor: a run of refusals means the model lost the vehicle (a
+    #: setpoint lost on its way to PX4 is not flown, while the filter propagates it), and gating those
+    #: samples out for good locks the filter out of the truth.
+    attitude_reset_after: int = 3
+    #: The attitude states' standard deviations once opened for that reset: Euler angles (rad), rates (rad/s).
+    attitude_reset_sigma: tuple[float, float] = (math.radians(10.0), 1.0)
 
 
 class Outcome(enum.Enum):
@@ -198,6 +206,8 @@ class _Measurement:
     t_s: float
     z: FloatArray
     R: FloatArray
+    #: Fused ungated after the attitude covariance is opened (EkfSettings.attitude_reset_after).
+    reset: bool = False
 
 
 @dataclass(slots=True)
@@ -250,6 +260,8 @@ class EstimatorHealth:
     attitude_accepted: int
     attitude_rejected: int
     attitude_too_old: int
+    #: Attitude samples fused ungated after a run of refusals (EkfSettings.attitude_reset_after).
+    attitude_resets: int
     non_finite_inputs: int
     non_finite_measurements: int
     #: Rewind-and-re-propagate passes run for delayed measurements or late inputs.
@@ -296,6 +308,7 @@ class ExtendedKalmanFilter:
         self.non_finite_inputs = 0
         self.non_finite_measurements = 0
         self.replays = 0
+        self.attitude_resets = 0
         #: NIS of the last measurement handed in (NaN if it was refused before gating).
         self.last_nis = math.nan
 
@@ -354,6 +367,7 @@ class ExtendedKalmanFilter:
             attitude_accepted=att.accepted,
             attitude_rejected=att.rejected,
             attitude_too_old=att.too_old,
+            attitude_resets=self.attitude_resets,
             non_finite_inputs=self.non_finite_inputs,
             non_finite_measurements=self.non_finite_measurements,
             replays=self.replays,
@@ -460,6 +474,10 @@ class ExtendedKalmanFilter:
             self.last_nis = math.nan
             return Outcome.REJECTED_NON_FINITE
         meas = _Measurement(sensor, float(t_s), z, R)
+        limit = self.settings.attitude_reset_after
+        if sensor is Sensor.ATTITUDE and 0 < limit <= stats.consecutive_rejections:
+            meas.reset = True
+            self.attitude_resets += 1
         if t_s < self._t - TIME_EPS_S:
             if t_s < self._nodes[0].t_s - TIME_EPS_S:
                 stats.too_old += 1
@@ -493,8 +511,10 @@ class ExtendedKalmanFilter:
             y = meas.z - x[POS]
             K, nis = gain_and_nis_direct(P, POS, meas.R, y)
         else:
+            if meas.reset:
+                P = self._opened_attitude(P)
             y, H = attitude_innovation(meas.z, x)
-            gate = self._attitude.gate
+            gate = math.inf if meas.reset else self._attitude.gate
             K, nis = gain_and_nis(P, H, meas.R, y)
         if not (nis <= gate):  # also refuses a NaN NIS (singular S)
             return False, nis
@@ -502,6 +522,19 @@ class ExtendedKalmanFilter:
         x[YAW_STATE] = wrap(float(x[YAW_STATE]))
         self._x, self._P = x, P
         return True, nis
+
+    def _opened_attitude(self, P: FloatArray) -> FloatArray:
+        """Return P with the attitude states (Euler angles and rates) uncorrelated and wide open."""
+        P = P.copy()
+        att = slice(EUL.start, EUL_RATE.stop)
+        P[att, :] = 0.0
+        P[:, att] = 0.0
+        angle_sigma, rate_sigma = self.settings.attitude_reset_sigma
+        for i in range(EUL.start, EUL.stop):
+            P[i, i] = angle_sigma**2
+        for i in range(EUL_RATE.start, EUL_RATE.stop):
+            P[i, i] = rate_sigma**2
+        return P
 
     # --- history -----------------------------------------------------------------------------------
 
