@@ -547,3 +547,21 @@ def test_that_a_run_of_refused_attitude_samples_re_locks_the_filter_onto_the_aut
     assert relocked[first : first + 4] == [Outcome.REJECTED_GATE] * 3 + [Outcome.ACCEPTED]
     assert relocked[-10:] == [Outcome.ACCEPTED] * 10 and abs(pitch) < math.radians(0.5)
     assert health.attitude_resets >= 1
+
+
+def test_that_reset_disturbance_zeroes_the_push_uncorrelated_and_refuses_older_measurements() -> None:
+    x0 = np.zeros(15)
+    x0[2] = 1.0
+    f = ExtendedKalmanFilter(SETTINGS, 0.0, x0, P0, HOVER_U)
+    for k in range(1, 101):  # the vehicle holds its height against a model that says it should climb
+        t = k * 0.01
+        f.set_input(t, [HOVER_U[0] * 1.1, 0.0, 0.0, 0.0])
+        f.predict(t)
+        if k % 5 == 0:
+            f.update_position(t, [0.0, 0.0, 1.0], np.eye(3) * 1e-4)
+    assert f.x[DIST][2] < -0.3  # it learnt a downward push
+    f.reset_disturbance(0.5)
+    assert np.all(f.x[DIST] == 0.0) and np.allclose(np.diag(f.P)[DIST], 0.25)
+    assert np.all(f.P[DIST, :12] == 0.0) and np.all(f.P[:12, DIST] == 0.0)
+    assert f.update_position(0.95, [0.0, 0.0, 1.0], np.eye(3) * 1e-4) is Outcome.REJECTED_TOO_OLD
+    assert f.update_position(1.0, [0.0, 0.0, 1.0], np.eye(3) * 1e-4) is Outcome.ACCEPTED

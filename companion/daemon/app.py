@@ -162,6 +162,7 @@ class Daemon:
         self.ekf: ExtendedKalmanFilter | None = None
         self.estimator_resets = 0
         self._sigma_high_since: float | None = None
+        self._was_landed = True
         self.R_attitude = attitude_measurement_covariance(config)
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
         self.pending: list[Command] = []
@@ -302,6 +303,11 @@ class Daemon:
         landed = status.landed_state is LandedState.ON_GROUND or (
             status.landed_state is LandedState.UNDEFINED and not status.armed
         )
+        if self._was_landed and not landed and self.ekf is not None:
+            self.ekf.reset_disturbance(self.config.estimator.initial_sigma.disturbance_m_s2)
+            if self.flight_log is not None:
+                self.flight_log.event(now, "lift-off: disturbance estimate restarted")
+        self._was_landed = landed
         obs = Observation(
             t_s=now,
             link_ok=status.connected,

@@ -523,6 +523,25 @@ class ExtendedKalmanFilter:
         self._x, self._P = x, P
         return True, nis
 
+    def reset_disturbance(self, sigma_m_s2: float) -> None:
+        """Restart the disturbance estimate at zero with standard deviation ``sigma_m_s2``, uncorrelated.
+
+        For lift-off: on the ground the legs carry what the thrust does not, which the model reads as a
+        disturbance; carried into the air, that bogus push becomes a height error that takes seconds to decay.
+        The history is dropped too (a measurement from before the reset is refused as too old): a replay must
+        not rewind through it.
+        """
+        if not self.settings.disturbance_states:
+            return
+        x, P = self._x.copy(), self._P.copy()
+        x[DIST] = 0.0
+        P[DIST, :] = 0.0
+        P[:, DIST] = 0.0
+        for i in range(DIST.start, DIST.stop):
+            P[i, i] = sigma_m_s2**2
+        self._x, self._P = x, P
+        self._nodes = [_Node(self._t, x, P, None)]
+
     def _opened_attitude(self, P: FloatArray) -> FloatArray:
         """Return P with the attitude states (Euler angles and rates) uncorrelated and wide open."""
         P = P.copy()
