@@ -132,8 +132,10 @@ def test_that_loss_bursts_keep_the_estimate_and_end_in_a_completed_route_or_a_ge
     counters = status["link"]["counters"]
     assert counters["fault_rx_bursts"] >= 1 and counters["fault_tx_bursts"] >= 1, counters
     cols = _columns(rig.flight_dirs()[-1])
-    flying = np.array([s in ("takeoff", "route") for s in cols["state"]])
-    est_err = _norm(cols, "est", "true", flying)
+    # On the route (1 m up, 3 m from the camera); the takeoff starts on the ground 4 m away, where the
+    # fixes themselves scatter by centimetres.
+    on_route = np.array([s == "route" for s in cols["state"]])
+    est_err = _norm(cols, "est", "true", on_route)
     assert len(est_err) > 300 and float(np.percentile(est_err, 95)) < 0.05
     _, errors = _route_errors(cols)
     health = status["estimator"]["health"]
