@@ -54,7 +54,8 @@ class StateStore:
     def __init__(self, state_dir: Path) -> None:
         self.state_dir = state_dir
         state_dir.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # held while the record file is written
+        self._slot_lock = threading.Lock()  # held only to swap the pending record (never across a write)
         self._pending: dict[str, Any] | None = None
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -80,13 +81,15 @@ class StateStore:
     def save_flight(self, record: dict[str, Any]) -> None:
         """Record the executive's current state (and log directory) for the next start to read, now."""
         with self._lock:
-            self._pending = None  # this record is newer than any still waiting
+            with self._slot_lock:
+                self._pending = None  # this record is newer than any still waiting
             write_atomic(self.state_dir / FLIGHT_FILE, json.dumps(record, default=str) + "\n", mode=0o640)
             self.records_written += 1
 
     def save_flight_soon(self, record: dict[str, Any]) -> None:
         """Hand the record to the writer thread (never blocks; a newer record replaces an unwritten one)."""
-        self._pending = record
+        with self._slot_lock:
+            self._pending = record
         if self._thread is None:
             self._thread = threading.Thread(target=self._writer, name="state-store", daemon=True)
             self._thread.start()
@@ -97,7 +100,8 @@ class StateStore:
             self._wake.wait()
             self._wake.clear()
             with self._lock:
-                record, self._pending = self._pending, None
+                with self._slot_lock:
+                    record, self._pending = self._pending, None
                 if record is None:
                     continue
                 try:
