@@ -130,3 +130,17 @@ def test_that_the_cli_says_the_daemon_is_not_running(tmp_path: Path) -> None:
         timeout=60,
     )
     assert proc.returncode == 1 and "daemon is not running" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_that_the_human_status_says_what_is_wrong_with_the_estimate() -> None:
+    from companion.commands.ops import format_status
+
+    text = format_status(
+        {
+            "state": "wait_estimator",
+            "reason": "estimator not ready",
+            "estimator": {"ok": False, "problem": "no fix for 3.0 s", "fix_age_s": 3.0},
+        }
+    )
+    assert "estimator    NOT READY (no fix for 3.0 s), last fix 3.0 s ago" in text
+    assert "estimator    ok," in format_status({"estimator": {"ok": True, "problem": "", "fix_age_s": 0.04}})

@@ -56,9 +56,8 @@ def format_status(s: dict[str, Any]) -> str:
     up = "up" if link.get("ok") else "DOWN"
     lines.append(f"vehicle      mode {link.get('mode')}, armed {link.get('armed')}, link {up}")
     est = s.get("estimator", {})
-    lines.append(
-        f"estimator    {'ok' if est.get('ok') else 'NOT READY'}, last fix {est.get('fix_age_s')} s ago"
-    )
+    verdict = "ok" if est.get("ok") else f"NOT READY ({est.get('problem') or 'unknown'})"
+    lines.append(f"estimator    {verdict}, last fix {est.get('fix_age_s')} s ago")
     if s.get("mission"):
         lines.append(f"mission      {s['mission'].get('name')} ({s['mission'].get('duration_s')} s)")
     loop = s.get("loop", {})
