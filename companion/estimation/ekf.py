@@ -16,7 +16,9 @@ paper is silent about:
 * **Gating.** A measurement whose normalised innovation squared (NIS, Mahalanobis distance squared) exceeds
   the gate is rejected and counted. The default gate carries the paper's 3.5-sigma rule to k dimensions:
   the chi-square(k) quantile with the same tail probability as |N(0, 1)| > 3.5 (4.65e-4), i.e. 17.8 for a
-  position fix (k = 3), 24.1 for attitude + body rates (k = 6).
+  position fix (k = 3), 24.1 for attitude + body rates (k = 6). The autopilot's attitude cannot lock the
+  filter out: after ``attitude_reset_after`` refusals in a row the next sample is fused ungated with the
+  attitude covariance opened (camera fixes have no such escape: a decoy must stay refused).
 * **Refusals.** Non-finite inputs, measurements or covariances are refused and counted, never propagated.
 * **Health.** :meth:`ExtendedKalmanFilter.health` returns covariance trace, NIS statistics, the age of the
   last fix and the counters, for the executive's failsafes.
