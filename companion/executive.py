@@ -255,7 +255,7 @@ def _takeoff(obs: Observation, plan: Plan, params: ExecutiveParams) -> Reference
 
 def _with_problem(text: str, obs: Observation) -> str:
     """Return ``text`` with the estimator's problem in parentheses when the daemon named one."""
-    if obs.estimator_problem and obs.estimator_ok is False:
+    if obs.estimator_problem:
         return f"{text} ({obs.estimator_problem})"
     return text
 

@@ -162,6 +162,8 @@ class Daemon:
         self.ekf: ExtendedKalmanFilter | None = None
         self.estimator_resets = 0
         self._sigma_high_since: float | None = None
+        #: The last tick's verdict on the estimate ("": fit to fly on), for ``status``.
+        self._problem = "no estimate yet"
         self._was_landed = True
         self.R_attitude = attitude_measurement_covariance(config)
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
@@ -308,13 +310,14 @@ class Daemon:
             if self.flight_log is not None:
                 self.flight_log.event(now, "lift-off: disturbance estimate restarted")
         self._was_landed = landed
+        self._problem = problem = self._estimator_problem(health)
         obs = Observation(
             t_s=now,
             link_ok=status.connected,
             vehicle_mode=status.mode_name if status.connected else None,
             armed=status.armed,
             landed=landed,
-            estimator_ok=not (problem := self._estimator_problem(health)),
+            estimator_ok=not problem,
             estimator_problem=problem,
             fix_age_s=health.last_fix_age_s if health is not None else math.inf,
             position_m=None if state is None else state.position_m,
@@ -461,10 +464,6 @@ class Daemon:
         """Return the expected IMU rate, Hz (the step of the hover-thrust random walk)."""
         return max(self.config.link.imu_rate_hz, 1.0)
 
-    def _estimator_ok(self, health: EstimatorHealth | None) -> bool:
-        """Return whether the estimate is fit to fly on (see :meth:`_estimator_problem`)."""
-        return not self._estimator_problem(health)
-
     def _estimator_problem(self, health: EstimatorHealth | None) -> str:
         """Return why the estimate is unfit to fly on ("" when it is fit: finite, tight enough, fixes not
         all refused).
@@ -482,7 +481,6 @@ class Daemon:
             return "not finite"
         fresh = health.last_fix_age_s <= _FRESH_FIX_S
         if fresh and health.position_sigma_m > ex.max_position_sigma_m:
-            # Counted from the filter's own time, so asking twice in one tick (status) changes nothing.
             if self._sigma_high_since is None:
                 self._sigma_high_since = health.t_s
             if health.t_s - self._sigma_high_since >= ex.sigma_grace_s:
@@ -799,8 +797,8 @@ class Daemon:
                 "requests": dict(self._request_results),
             },
             "estimator": {
-                "ok": self._estimator_ok(health),
-                "problem": self._estimator_problem(health),
+                "ok": not self._problem,
+                "problem": self._problem,
                 "fix_age_s": None if health is None else round(health.last_fix_age_s, 3),
                 "health": None if health is None else {k: v for k, v in asdict(health).items()},
                 "hover_thrust": self.hover.hover_thrust,
