@@ -565,3 +565,98 @@ def test_that_reset_disturbance_zeroes_the_push_uncorrelated_and_refuses_older_m
     assert np.all(f.P[DIST, :12] == 0.0) and np.all(f.P[:12, DIST] == 0.0)
     assert f.update_position(0.95, [0.0, 0.0, 1.0], np.eye(3) * 1e-4) is Outcome.REJECTED_TOO_OLD
     assert f.update_position(1.0, [0.0, 0.0, 1.0], np.eye(3) * 1e-4) is Outcome.ACCEPTED
+
+
+def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
+    """Return a converged filter at (0, 0, 1) that believes the vehicle hovers still."""
+    from dataclasses import replace
+
+    x0 = np.zeros(15)
+    x0[2] = 1.0
+    f = ExtendedKalmanFilter(
+        replace(SETTINGS, position_reset_after=position_reset_after), 0.0, x0, P0 * 0.01, HOVER_U
+    )
+    for k in range(1, 51):
+        t = k * 0.01
+        f.predict(t)
+        if k % 5 == 0:
+            f.update_position(t, [0.0, 0.0, 1.0], np.eye(3) * 1e-4)
+        if k % 2 == 0:
+            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
+    return f
+
+
+def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_velocity() -> None:
+    # The vehicle was kicked: it moves at 1 m/s along x while the model says it hovers (a take-off kick,
+    # a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the motion at 20 Hz, 50 ms late.
+    rng = np.random.default_rng(3)
+    results = {}
+    for after in (0, 5):
+        f = _hovering_filter(after)
+        outcomes = []
+        for k in range(51, 151):
+            t = k * 0.01
+            f.predict(t)
+            if k % 2 == 0:
+                f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
+            if k % 5 == 0:
+                t_fix = t - 0.05
+                p = np.array([0.2 + 1.0 * (t_fix - 0.5), 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
+                outcomes.append(f.update_position(t_fix, p, np.eye(3) * 1e-4))
+        results[after] = (outcomes, f.x, f.health())
+    locked, _, h_locked = results[0]
+    assert locked[-5:] == [Outcome.REJECTED_GATE] * 5 and h_locked.position_resets == 0
+    relocked, x, h = results[5]
+    first = relocked.index(Outcome.REJECTED_GATE)
+    # Four refusals, then the fifth fix re-locks onto their line; from then on fixes are fused again.
+    assert relocked[first : first + 5] == [Outcome.REJECTED_GATE] * 4 + [Outcome.ACCEPTED]
+    assert relocked[-5:] == [Outcome.ACCEPTED] * 5 and h.position_resets == 1
+    assert abs(x[0] - (0.2 + 1.0 * 1.0)) < 0.03 and abs(x[3] - 1.0) < 0.1  # position and velocity found
+    assert h.consecutive_position_rejections == 0
+
+
+def test_that_a_lone_decoy_and_scattered_fixes_never_re_lock_the_position() -> None:
+    rng = np.random.default_rng(4)
+    f = _hovering_filter(5)
+    scattered = []
+    for k in range(51, 251):
+        t = k * 0.01
+        f.predict(t)
+        if k % 2 == 0:
+            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
+        if k % 5 == 0:
+            t_fix = t - 0.05
+            if k < 150:  # the vehicle's own fixes, with one decoy 1 m off among them
+                p = np.array([0.0, 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
+                if k == 100:
+                    p = p + np.array([1.0, 0.0, 0.0])
+            else:  # then only fixes scattered 0.5 m around (a broken detector): no line through them
+                p = np.array([0.0, 0.0, 1.0]) + 0.5 * rng.standard_normal(3)
+            outcome = f.update_position(t_fix, p, np.eye(3) * 1e-4)
+            if k >= 150:
+                scattered.append(outcome)
+            if k == 145:
+                assert f.health().position_rejected == 1  # the decoy, alone
+                assert np.linalg.norm(f.x[:3] - [0.0, 0.0, 1.0]) < 0.02
+    assert f.health().position_resets == 0
+    # Now and then one passes as the prediction widens, but no run of them is ever taken for motion.
+    assert scattered.count(Outcome.REJECTED_GATE) >= 0.7 * len(scattered)
+
+
+def test_that_a_zero_velocity_update_holds_a_still_vehicle_and_refuses_real_motion() -> None:
+    x0 = np.zeros(15)
+    f = ExtendedKalmanFilter(SETTINGS, 0.0, x0, P0, HOVER_U)
+    rng = np.random.default_rng(5)
+    still = []
+    for k in range(1, 201):  # on the ground: fixes with 4 cm of range noise, velocity held at zero
+        t = k * 0.01
+        f.predict(t)
+        if k % 5 == 0:
+            f.update_position(t, 0.04 * rng.standard_normal(3), np.eye(3) * 0.04**2)
+        if k % 1 == 0:
+            f.update_velocity(t, np.zeros(3), np.eye(3) * 0.05**2)
+        still.append(np.linalg.norm(f.x[3:6]))
+    assert max(still[50:]) < 0.05  # the fixes' noise never reads as motion
+    assert f.health().velocity_accepted == 200 and f.health().velocity_rejected == 0
+    f2 = ExtendedKalmanFilter(SETTINGS, 0.0, np.r_[0.0, 0, 0, 2.0, 0, 0, np.zeros(9)], P0 * 0.01, HOVER_U)
+    assert f2.update_velocity(0.0, np.zeros(3), np.eye(3) * 0.05**2) is Outcome.REJECTED_GATE

@@ -18,7 +18,12 @@ paper is silent about:
   the chi-square(k) quantile with the same tail probability as |N(0, 1)| > 3.5 (4.65e-4), i.e. 17.8 for a
   position fix (k = 3), 24.1 for attitude + body rates (k = 6). The autopilot's attitude cannot lock the
   filter out: after ``attitude_reset_after`` refusals in a row the next sample is fused ungated with the
-  attitude covariance opened (camera fixes have no such escape: a decoy must stay refused).
+  attitude covariance opened. Camera fixes re-lock the position only on evidence: after
+  ``position_reset_after`` refusals in a row that agree with each other (a constant-velocity line through
+  them fits within the same gate), the prediction is what is wrong — the position and velocity restart from
+  that line with their covariance opened. A lone decoy, or fixes that scatter, stay refused.
+* **Zero-velocity updates.** ``update_velocity`` fuses a velocity measurement (e.g. zero while the
+  autopilot says the vehicle is on the ground), gated like the rest.
 * **Refusals.** Non-finite inputs, measurements or covariances are refused and counted, never propagated.
 * **Health.** :meth:`ExtendedKalmanFilter.health` returns covariance trace, NIS statistics, the age of the
   last fix and the counters, for the executive's failsafes.
@@ -63,6 +68,11 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Times closer than this are the same instant, s (float round-off of t = k dt, as in CommandDelay).
 TIME_EPS_S = 1e-9
+#: Step lengths are rounded to this grid for the step's constants and Q, s. The daemon's steps are as
+#: irregular as real time (every predict a new length): computed exactly, eq. 2's transition and Q cost more
+#: than the rest of the filter. Rounding moves a step's dynamics by at most 5 us (5 um at 1 m/s); the
+#: filter's own time stays exact, and the lockstep's 10 ms and 5 ms steps lie on the grid.
+_STEP_GRID_S = 1e-5
 _NIS_WINDOW = 50
 
 
@@ -184,6 +194,13 @@ class EkfSettings:
     attitude_reset_after: int = 3
     #: The attitude states' standard deviations once opened for that reset: Euler angles (rad), rates (rad/s).
     attitude_reset_sigma: tuple[float, float] = (math.radians(10.0), 1.0)
+    #: After this many camera fixes in a row refused by the gate that agree with each other (a
+    #: constant-velocity line through them passes the gate), position and velocity restart from that line
+    #: (0: never). Real motion the model missed (a take-off kick, a lost setpoint) must not lock the filter
+    #: out of a healthy camera; a lone decoy or scattered fixes do not agree and stay refused.
+    position_reset_after: int = 5
+    #: Floors on the standard deviations of the re-locked position (m) and velocity (m/s).
+    position_reset_sigma: tuple[float, float] = (0.02, 0.1)
 
 
 class Outcome(enum.Enum):
@@ -200,6 +217,7 @@ class Sensor(enum.Enum):
 
     POSITION = "position"
     ATTITUDE = "attitude"
+    VELOCITY = "velocity"
 
 
 @dataclass(slots=True)
@@ -210,6 +228,10 @@ class _Measurement:
     R: FloatArray
     #: Fused ungated after the attitude covariance is opened (EkfSettings.attitude_reset_after).
     reset: bool = False
+    #: A position fix that re-locks the filter if the gate refuses it (EkfSettings.position_reset_after):
+    #: the line through the refused fixes at this fix's time — position (3), velocity (3) and their 6x6
+    #: covariance.
+    relock: tuple[FloatArray, FloatArray, FloatArray] | None = None
 
 
 @dataclass(slots=True)
@@ -264,6 +286,11 @@ class EstimatorHealth:
     attitude_too_old: int
     #: Attitude samples fused ungated after a run of refusals (EkfSettings.attitude_reset_after).
     attitude_resets: int
+    #: Position re-locks onto refused but mutually consistent fixes (EkfSettings.position_reset_after).
+    position_resets: int
+    #: Velocity measurements (zero-velocity updates on the ground) accepted / refused by the gate.
+    velocity_accepted: int
+    velocity_rejected: int
     non_finite_inputs: int
     non_finite_measurements: int
     #: Rewind-and-re-propagate passes run for delayed measurements or late inputs.
@@ -304,13 +331,21 @@ class ExtendedKalmanFilter:
         self._nodes: list[_Node] = [_Node(self._t, self._x, self._P, None)]
         self._steps: dict[tuple[float, bool], tuple[StepCoefficients, FloatArray]] = {}
         self._H_position = position_jacobian(n)
+        self._H_velocity = np.zeros((3, n))
+        self._H_velocity[:, VEL] = np.eye(3)
         # Per sensor (attributes rather than a dict keyed by the enum: Enum.__hash__ is Python code).
         self._position = _SensorStats(gate_threshold(settings.gate_sigma, 3))
         self._attitude = _SensorStats(gate_threshold(settings.gate_sigma, 6))
+        self._velocity = _SensorStats(gate_threshold(settings.gate_sigma, 3))
         self.non_finite_inputs = 0
         self.non_finite_measurements = 0
         self.replays = 0
         self.attitude_resets = 0
+        self.position_resets = 0
+        #: The camera fixes refused in a row (t, z, R), newest last: the evidence for a re-lock.
+        self._refused_fixes: deque[tuple[float, FloatArray, FloatArray]] = deque(
+            maxlen=max(settings.position_reset_after, 1)
+        )
         #: NIS of the last measurement handed in (NaN if it was refused before gating).
         self.last_nis = math.nan
 
@@ -370,6 +405,9 @@ class ExtendedKalmanFilter:
             attitude_rejected=att.rejected,
             attitude_too_old=att.too_old,
             attitude_resets=self.attitude_resets,
+            position_resets=self.position_resets,
+            velocity_accepted=self._velocity.accepted,
+            velocity_rejected=self._velocity.rejected,
             non_finite_inputs=self.non_finite_inputs,
             non_finite_measurements=self.non_finite_measurements,
             replays=self.replays,
@@ -408,18 +446,21 @@ class ExtendedKalmanFilter:
         self._prune()
 
     def _step(self, h: float, known: bool) -> tuple[StepCoefficients, FloatArray]:
-        cached = self._steps.get((h, known))
+        """Return the step constants and Q of a step of about ``h`` s (see _STEP_GRID_S), cached."""
+        key = (round(h / _STEP_GRID_S), known)
+        cached = self._steps.get(key)
         if cached is None:
-            if len(self._steps) > 256:  # a handful of distinct step lengths recur; bound the cache anyway
+            if len(self._steps) > 4096:  # real-time steps are irregular: bound the cache anyway
                 self._steps.clear()
             noise = self.settings.noise
             if not known and self.settings.uncontrolled_noise is not None:
                 noise = self.settings.uncontrolled_noise
+            hq = key[0] * _STEP_GRID_S if key[0] > 0 else h
             cached = (
-                step_coefficients(self.settings.model, h, self.n),
-                process_noise_covariance(noise, h, self.n, self.settings.model),
+                step_coefficients(self.settings.model, hq, self.n),
+                process_noise_covariance(noise, hq, self.n, self.settings.model),
             )
-            self._steps[(h, known)] = cached
+            self._steps[key] = cached
         return cached
 
     def _propagate(self, t_to: float) -> None:
@@ -439,7 +480,7 @@ class ExtendedKalmanFilter:
                 if h > max_step:
                     # Equal pieces, so the linearisation stays local without leaving a sliver at the end.
                     h = h / math.ceil(h / max_step - 1e-12)
-                cached = steps.get((h, known))
+                cached = steps.get((round(h / _STEP_GRID_S), known))
                 coefficients, Q = cached if cached is not None else self._step(h, known)
                 x, F = transition(x, u, model, coefficients, wrap_yaw=True)
                 P = predict_covariance(P, F, Q)
@@ -454,6 +495,16 @@ class ExtendedKalmanFilter:
         z = np.array(p_m, dtype=np.float64)
         return self._measure(Sensor.POSITION, self._position, t_meas_s, z, np.array(R_m2, dtype=np.float64))
 
+    def update_velocity(self, t_meas_s: float, v_m_s: npt.ArrayLike, R_m2_s2: npt.ArrayLike) -> Outcome:
+        """Fuse a velocity measurement (ENU, m/s) valid at t_meas_s with covariance R (3x3, m^2/s^2).
+
+        The daemon's zero-velocity update: while the autopilot reports the vehicle on the ground and we are
+        not lifting it off, its velocity is zero (the camera fixes' noise must not read as motion).
+        """
+        z = np.array(v_m_s, dtype=np.float64)
+        R = np.array(R_m2_s2, dtype=np.float64)
+        return self._measure(Sensor.VELOCITY, self._velocity, t_meas_s, z, R)
+
     def update_attitude(
         self, t_meas_s: float, euler_rad: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, R: npt.ArrayLike
     ) -> Outcome:
@@ -464,7 +515,7 @@ class ExtendedKalmanFilter:
     def _measure(
         self, sensor: Sensor, stats: _SensorStats, t_s: float, z: FloatArray, R: FloatArray
     ) -> Outcome:
-        m = N_POSITION_MEASUREMENT if sensor is Sensor.POSITION else N_ATTITUDE_MEASUREMENT
+        m = N_ATTITUDE_MEASUREMENT if sensor is Sensor.ATTITUDE else N_POSITION_MEASUREMENT
         # One finiteness test for all of it: a NaN or inf anywhere makes the sum non-finite (Python's sum
         # of the few elements is cheaper than numpy's reduction).
         if (
@@ -480,6 +531,8 @@ class ExtendedKalmanFilter:
         if sensor is Sensor.ATTITUDE and 0 < limit <= stats.consecutive_rejections:
             meas.reset = True
             self.attitude_resets += 1
+        if sensor is Sensor.POSITION:
+            meas.relock = self._relock_line(meas)
         if t_s < self._t - TIME_EPS_S:
             if t_s < self._nodes[0].t_s - TIME_EPS_S:
                 stats.too_old += 1
@@ -495,6 +548,13 @@ class ExtendedKalmanFilter:
             self._prune()
         self.last_nis = stats.last_nis = nis
         stats.window.append(nis)
+        if sensor is Sensor.POSITION:
+            if accepted:
+                if meas.relock is not None and not nis <= stats.gate:
+                    self.position_resets += 1  # counted here: a replay that re-applies it is not a new one
+                self._refused_fixes.clear()
+            else:
+                self._refused_fixes.append((meas.t_s, z, R))
         if accepted:
             stats.accepted += 1
             stats.consecutive_rejections = 0
@@ -505,6 +565,42 @@ class ExtendedKalmanFilter:
         stats.consecutive_rejections += 1
         return Outcome.REJECTED_GATE
 
+    def _relock_line(self, meas: _Measurement) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Return the constant-velocity line through the refused fixes and ``meas`` at meas.t_s (position,
+        velocity, their 6x6 covariance), or None unless enough of them agree with it (the same gate).
+
+        Weighted least squares of p(t) = a + b (t - t_meas) over the last ``position_reset_after`` fixes;
+        they agree when the residuals' chi-square passes the gate's tail probability for 3N - 6 dof.
+        """
+        n_needed = self.settings.position_reset_after
+        refused = self._refused_fixes
+        if n_needed < 3 or len(refused) < n_needed - 1:
+            return None
+        fixes = [*list(refused)[-(n_needed - 1) :], (meas.t_s, meas.z, meas.R)]
+        t_ref = meas.t_s
+        A = np.zeros((6, 6))
+        rhs = np.zeros(6)
+        blocks = []
+        for t, z, R in fixes:
+            W = np.linalg.inv(R)
+            dt = t - t_ref
+            J = np.hstack((np.eye(3), dt * np.eye(3)))  # (3, 6): p(t) = a + dt b
+            A += J.T @ W @ J
+            rhs += J.T @ W @ z
+            blocks.append((J, W, z))
+        try:
+            cov: FloatArray = np.linalg.inv(A).astype(np.float64)
+        except np.linalg.LinAlgError:
+            return None
+        theta: FloatArray = cov @ rhs
+        chi2 = sum(float((z - J @ theta) @ W @ (z - J @ theta)) for J, W, z in blocks)
+        if not chi2 <= gate_threshold(self.settings.gate_sigma, 3 * len(fixes) - 6):
+            return None
+        pos_floor, vel_floor = self.settings.position_reset_sigma
+        cov[:3, :3] += np.eye(3) * pos_floor**2
+        cov[3:, 3:] += np.eye(3) * vel_floor**2
+        return theta[:3], theta[3:], cov
+
     def _apply(self, meas: _Measurement) -> tuple[bool, float]:
         """Gate and fuse ``meas`` into x, P (the filter is at meas.t_s); return (accepted, NIS)."""
         x, P = self._x, self._P
@@ -512,6 +608,13 @@ class ExtendedKalmanFilter:
             H, gate = self._H_position, self._position.gate
             y = meas.z - x[POS]
             K, nis = gain_and_nis_direct(P, POS, meas.R, y)
+            if not (nis <= gate) and meas.relock is not None:
+                self._relock(meas.relock)
+                return True, nis
+        elif meas.sensor is Sensor.VELOCITY:
+            H, gate = self._H_velocity, self._velocity.gate
+            y = meas.z - x[VEL]
+            K, nis = gain_and_nis_direct(P, VEL, meas.R, y)
         else:
             if meas.reset:
                 P = self._opened_attitude(P)
@@ -524,6 +627,24 @@ class ExtendedKalmanFilter:
         x[YAW_STATE] = wrap(float(x[YAW_STATE]))
         self._x, self._P = x, P
         return True, nis
+
+    def _relock(self, line: tuple[FloatArray, FloatArray, FloatArray]) -> None:
+        """Restart position and velocity from ``line`` (position, velocity, 6x6 covariance), uncorrelated
+        with the other states; the disturbance's variance is opened to at least the velocity's."""
+        p, v, cov = line
+        x, P = self._x.copy(), self._P.copy()
+        x[POS] = p
+        x[VEL] = v
+        pv = slice(POS.start, VEL.stop)
+        P[pv, :] = 0.0
+        P[:, pv] = 0.0
+        P[pv, pv] = cov
+        if self.n == N_STATE_DISTURBANCE:
+            # A model that lost the vehicle may have learnt a wrong push: let the fixes correct it quickly.
+            floor = float(np.max(np.diag(cov)[3:]))
+            for i in range(DIST.start, DIST.stop):
+                P[i, i] = max(P[i, i], floor)
+        self._x, self._P = x, 0.5 * (P + P.T)
 
     def reset_disturbance(self, sigma_m_s2: float) -> None:
         """Restart the disturbance estimate at zero with standard deviation ``sigma_m_s2``, uncorrelated.
