@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from bench.timing import median_call_us
-from companion.config import load_config
+from companion.config import control_law, load_config
 from companion.planning.reference import Phase, stationary_sample
-from companion.sim.lockstep import build_law
 from companion.state import VehicleState
 
 
@@ -19,9 +18,9 @@ def run() -> dict[str, float]:
     ref = stationary_sample(0.0, (0.0, 0.0, 1.0), 0.0, Phase.ROUTE)
     out: dict[str, float] = {}
     for law in ("paper", "full_order"):
-        controller = build_law(load_config(overrides=[f"control.law={law}"]))
+        controller = control_law(load_config(overrides=[f"control.law={law}"]))
         out[f"{law}_command_us"] = median_call_us(lambda c=controller: c.command(state, ref))
-    delayed = build_law(load_config(overrides=["vehicle.attitude.delay_s=0.05"]))
+    delayed = control_law(load_config(overrides=["vehicle.attitude.delay_s=0.05"]))
     t = [0.0]
 
     def tick() -> None:

@@ -23,6 +23,7 @@ import numpy as np
 
 from companion.config import (
     attitude_measurement_covariance,
+    control_law,
     ekf_initial_covariance,
     ekf_settings,
     load_config,
@@ -31,7 +32,6 @@ from companion.estimation import ExtendedKalmanFilter
 from companion.link import px4
 from companion.link.codec import MavlinkCodec
 from companion.planning.reference import Phase, stationary_sample
-from companion.sim.lockstep import build_law
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,7 +47,7 @@ def tick_cost_us() -> dict[str, float]:
     ekf = ExtendedKalmanFilter(ekf_cfg, 0.0, x0, P0, np.array([m * g, 0.0, 0.0, 0.0]))
     R_att = attitude_measurement_covariance(config)
     R_fix = np.eye(3) * 1e-4
-    law = build_law(config)
+    law = control_law(config)
     codec = MavlinkCodec(1, 191)
     ref = stationary_sample(0.0, (0.0, 0.0, 1.0), 0.0, Phase.ROUTE)
     rng = np.random.default_rng(0)

@@ -20,14 +20,15 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from companion.control.command import Limits
-from companion.control.full_order import FullOrderGains
-from companion.control.paper import PaperGains
+from companion.control.command import ControlLaw, Limits
+from companion.control.full_order import FullOrderGains, FullOrderLaw
+from companion.control.paper import PaperGains, PaperLaw
 from companion.control.thrust import HoverThrustEstimator, ThrustMap
 from companion.dynamics import STANDARD_GRAVITY_M_S2, AttitudeResponse, PlantParams
 from companion.errors import ConfigError
 from companion.estimation import EkfSettings, ProcessNoise
 from companion.executive import EngageMode, ExecutiveParams, FailsafeAction
+from companion.flight import FlightParams
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -124,6 +125,9 @@ class HoverThrustConfig(Section, frozen=True):
     process_noise_per_s: NonNegative = 0.0036**2
     accel_noise_m_s2: Positive = 0.5
     gate_sigma: Positive = 3.0
+    #: Learn only this far above the take-off point, m (PX4's estimator waits for 1 m; on the ground the
+    #: legs carry what the thrust does not, which it would learn as hover thrust).
+    min_height_m: NonNegative = 0.5
 
 
 class ControlConfig(Section, frozen=True):
@@ -173,6 +177,9 @@ class ExecutiveConfig(Section, frozen=True):
     #: The position sigma must stay above max_position_sigma_m this long before it counts, s (a blip between
     #: two slow fixes on the ground, 4 m from the camera, must not abort a start).
     sigma_grace_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3
+    #: Taking off, the vehicle counts as in the air (tilt commanded, disturbance states restarted) once the
+    #: estimate is this far above where it stood, m.
+    lift_off_height_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.1
     geofence: GeofenceConfig | None = None
     geofence_margin_m: NonNegative = 0.5
     land_confirm_timeout_s: Positive = 5.0
@@ -383,10 +390,22 @@ class EstimatorConfig(Section, frozen=True):
     #: After this many autopilot attitude samples in a row refused by the gate, the next is fused ungated
     #: with the attitude covariance opened (the model lost the vehicle: setpoints lost on the link); 0: never.
     attitude_reset_after: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
+    #: After this many camera fixes in a row refused by the gate that agree on a constant-velocity line, the
+    #: position and velocity restart from it (the prediction lost real motion); 0: never. At least 3.
+    position_reset_after: Annotated[int, msgspec.Meta(ge=0, le=100)] = 5
+    #: Zero-velocity update while PX4 reports the vehicle landed (and we are not taking off), m/s; 0: off.
+    zero_velocity_sigma_m_s: NonNegative = 0.05
     #: How old a measurement may be and still be applied at its own time, s.
     history_s: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.3
     #: Longest single prediction step, s.
     max_predict_step_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.02
+
+    def __post_init__(self) -> None:
+        if self.position_reset_after in (1, 2):
+            raise ValueError(
+                f"position_reset_after must be 0 (off) or >= 3 (a line needs 3 fixes to be tested), "
+                f"got {self.position_reset_after}"
+            )
 
 
 # --- camera and vision ----------------------------------------------------------------------------------
@@ -669,6 +688,7 @@ def ekf_settings(config: Config) -> EkfSettings:
         disturbance_states=e.disturbance_states,
         gate_sigma=e.gate_sigma,
         attitude_reset_after=e.attitude_reset_after,
+        position_reset_after=e.position_reset_after,
         history_s=e.history_s,
         max_step_s=e.max_predict_step_s,
         uncontrolled_noise=ProcessNoise(
@@ -693,6 +713,38 @@ def attitude_measurement_covariance(config: Config) -> npt.NDArray[np.float64]:
     """Return R (6x6) of the autopilot's [euler (rad), body rates (rad/s)] as the EKF assumes it."""
     e = config.estimator
     return np.diag([math.radians(e.attitude_sigma_deg) ** 2] * 3 + [e.body_rate_sigma_rad_s**2] * 3)
+
+
+def control_law(config: Config) -> ControlLaw:
+    """Return the configured control law on the configured vehicle model."""
+    model = config.vehicle.plant_params()
+    limits = command_limits(config)
+    if config.control.law == "paper":
+        return PaperLaw(config.control.paper.gains(), model, limits)
+    return FullOrderLaw(config.control.full_order.gains(), model, limits)
+
+
+def flight_params(config: Config) -> FlightParams:
+    """Return what the daemon's per-tick flight core is built from."""
+    ex = config.executive
+    return FlightParams(
+        ekf=ekf_settings(config),
+        P0=ekf_initial_covariance(config),
+        R_attitude=attitude_measurement_covariance(config),
+        executive=ex.params(),
+        thrust=thrust_map(config),
+        hte=hover_thrust_estimator(config),
+        hte_enabled=config.control.hover_thrust_estimator.enabled,
+        hover_thrust=config.vehicle.hover_thrust,
+        imu_rate_hz=config.link.imu_rate_hz,
+        disturbance_sigma_m_s2=config.estimator.initial_sigma.disturbance_m_s2,
+        max_position_sigma_m=ex.max_position_sigma_m,
+        max_consecutive_rejections=ex.max_consecutive_rejections,
+        sigma_grace_s=ex.sigma_grace_s,
+        lift_off_height_m=ex.lift_off_height_m,
+        hte_min_height_m=config.control.hover_thrust_estimator.min_height_m,
+        zero_velocity_sigma_m_s=config.estimator.zero_velocity_sigma_m_s,
+    )
 
 
 # --- loading -------------------------------------------------------------------------------------------

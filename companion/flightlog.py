@@ -41,7 +41,8 @@ _V = ("vx", "vy", "vz")
 _E = ("roll", "pitch", "yaw")
 
 #: The columns of flight.csv, in order. ``t_s`` is when the tick ran (every value of the row refers to it),
-#: ``tick_s`` when it was due on the 100 Hz grid. String columns: ``state``, ``phase``.
+#: ``tick_s`` when it was due on the 100 Hz grid. String columns: ``state``, ``phase``, ``setpoint`` (what the
+#: setpoint was made of: none, idle, lift_off, track; companion.flight.SetpointKind).
 COLUMNS: tuple[str, ...] = (
     "t_s",
     "tick_s",
@@ -69,8 +70,9 @@ COLUMNS: tuple[str, ...] = (
     "work_ms",
     "latency_ms",
     "pipeline_ms",
+    "setpoint",
 )
-_STRING_COLUMNS = {"state", "phase"}
+_STRING_COLUMNS = {"state", "phase", "setpoint"}
 
 
 def _format(value: object) -> str:

@@ -41,6 +41,7 @@ import pymap3d
 
 from companion.config import NonNegative, Positive, Section, apply_override, decode, read_yaml
 from companion.errors import ConfigError, MissionError
+from companion.executive import Plan
 from companion.frames import ned_to_enu, yaw_enu_to_ned
 from companion.planning.route import Route, RouteParams, YawMode, plan_route
 
@@ -312,3 +313,13 @@ def load_and_plan(
     except MissionError as exc:
         raise MissionError(f"{path}: {exc}") from None
     return mission, route
+
+
+def mission_plan(mission: Mission, route: Route) -> Plan:
+    """Return the executive's plan of a planned mission (its geofence as ENU boxes)."""
+    fence = mission.geofence
+    lo = hi = None
+    if fence is not None:
+        lo = (fence.min_x_m, fence.min_y_m, fence.min_z_m)
+        hi = (fence.max_x_m, fence.max_y_m, fence.max_z_m)
+    return Plan(mission.name, route, lo, hi)

@@ -95,6 +95,9 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
   gate_sigma: 3.5             # Mahalanobis gate, paper's sigma units: chi-square quantile of the same tail (17.8 for 3-D)
   attitude_reset_after: 3     # after this many attitude samples in a row refused by the gate, fuse the next ungated with the
                               #   attitude covariance opened (setpoints lost on the link make the model lose the vehicle); 0: never
+  position_reset_after: 5     # after this many camera fixes in a row refused by the gate that agree on a constant-velocity line,
+                              #   restart position and velocity from that line (the prediction missed real motion); 0: never
+  zero_velocity_sigma_m_s: 0.05  # zero-velocity update while PX4 reports the vehicle landed and we are not taking off, m/s; 0: off
   history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
   max_predict_step_s: 0.02    # longest single prediction step, s
 
@@ -122,6 +125,7 @@ control:
     process_noise_per_s: 1.296e-05   # random-walk variance growth per s (PX4 HTE_HT_NOISE = 0.0036, squared)
     accel_noise_m_s2: 0.5            # vertical acceleration measurement noise, m/s^2
     gate_sigma: 3.0                  # innovations beyond this many sigma are ignored
+    min_height_m: 0.5                # learn only this far above the take-off point, m (PX4 waits for 1 m; on the ground the legs carry the weight)
 
 executive:                    # the mission state machine (companion/executive.py)
   engage: pilot               # pilot: the pilot switches PX4 to OFFBOARD while setpoints stream | auto: arm + OFFBOARD + take off
@@ -139,6 +143,7 @@ executive:                    # the mission state machine (companion/executive.p
   max_position_sigma_m: 0.15  # the estimate is unfit to fly on beyond this position sigma (largest axis), m
   max_consecutive_rejections: 10   # ... or after this many camera fixes in a row refused by the gate
   sigma_grace_s: 0.3          # the position sigma must stay above max_position_sigma_m this long before it counts, s
+  lift_off_height_m: 0.1      # taking off, the vehicle counts as in the air (tilt commanded, disturbance restarted) this far above its ground, m
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
   land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s

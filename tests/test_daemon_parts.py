@@ -159,37 +159,30 @@ def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> N
     assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)
 
 
-def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not(
-    tmp_path: Path,
-) -> None:
+def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not() -> None:
     from dataclasses import replace
 
     import numpy as np
 
-    from companion.config import ekf_initial_covariance, ekf_settings, load_config
-    from companion.daemon.app import Daemon
+    from companion.config import control_law, ekf_initial_covariance, ekf_settings, flight_params, load_config
     from companion.estimation import ExtendedKalmanFilter
+    from companion.flight import FlightCore
 
-    config = load_config(
-        overrides=[
-            f"daemon.control_socket={tmp_path / 'c.sock'}",
-            f"daemon.state_dir={tmp_path / 'state'}",
-            f"daemon.log_dir={tmp_path / 'logs'}",
-        ]
-    )
-    daemon = Daemon(config)
+    config = load_config()
+    core = FlightCore(flight_params(config), control_law(config))
     n = 15
     base = ExtendedKalmanFilter(
         ekf_settings(config), 0.0, np.zeros(n), ekf_initial_covariance(config), [4.0, 0.0, 0.0, 0.0]
     ).health()
     fit = replace(base, position_sigma_m=0.05, last_fix_age_s=0.05)
     loose = replace(fit, position_sigma_m=0.2)
-    assert daemon._estimator_problem(replace(fit, t_s=1.0)) == ""
+    problem = core._estimator_problem
+    assert problem(replace(fit, t_s=1.0)) == ""
     # Above max_position_sigma_m (0.15) for less than sigma_grace_s (0.3 s): still fit to fly on.
-    assert [daemon._estimator_problem(replace(loose, t_s=t)) for t in (1.0, 1.1, 1.2)] == ["", "", ""]
-    assert daemon._estimator_problem(replace(fit, t_s=1.25)) == ""  # back down: the grace starts again
-    problems = [daemon._estimator_problem(replace(loose, t_s=t)) for t in (1.3, 1.5, 1.6)]
+    assert [problem(replace(loose, t_s=t)) for t in (1.0, 1.1, 1.2)] == ["", "", ""]
+    assert problem(replace(fit, t_s=1.25)) == ""  # back down: the grace starts again
+    problems = [problem(replace(loose, t_s=t)) for t in (1.3, 1.5, 1.6)]
     assert problems[:2] == ["", ""] and problems[2] == "position sigma 0.200 m > 0.15"
-    assert daemon._estimator_problem(replace(fit, t_s=2.0, last_fix_age_s=3.0)) == "no fix for 3.0 s"
-    assert daemon._estimator_problem(replace(fit, t_s=2.0, finite=False)) == "not finite"
-    assert daemon._estimator_problem(None) == "no estimate yet"
+    assert problem(replace(fit, t_s=2.0, last_fix_age_s=3.0)) == "no fix for 3.0 s"
+    assert problem(replace(fit, t_s=2.0, finite=False)) == "not finite"
+    assert problem(None) == "no estimate yet"

@@ -4,7 +4,9 @@ PX4's offboard attitude setpoint takes thrust in [0, 1]. With linear thrust (PX4
 ``THR_MDL_FAC = 0`` model) ``u1 = (thrust / hover_thrust) m g``, where ``hover_thrust`` is the normalised
 thrust that holds the vehicle up (PX4's MPC_THR_HOVER). A wrong value leaves a height offset, so
 :class:`HoverThrustEstimator` refines it in flight from the measured vertical acceleration, as PX4's
-``mc_hover_thrust_estimator`` does (which does not run in offboard attitude flight).
+``mc_hover_thrust_estimator`` does (which does not run in offboard attitude flight). Like PX4's, it must
+only be fed in the air: on the ground the legs carry what the thrust does not, and an estimator fed there
+learns the commanded thrust as the hover thrust (the shell decides when the vehicle is in the air).
 """
 
 from __future__ import annotations
@@ -82,15 +84,20 @@ class HoverThrustEstimator:
         vertical_accel_m_s2: float,
         thrust_normalised: float,
         tilt_cos: float,
+        noise_scale: float = 1.0,
     ) -> HoverThrustEstimate:
-        """Return the estimate after ``dt_s`` of random walk and one acceleration measurement."""
+        """Return the estimate after ``dt_s`` of random walk and one acceleration measurement.
+
+        ``noise_scale`` (>= 1) widens the measurement noise, as PX4 does in fast motion (drag and prop wash
+        the model does not know): see :func:`motion_noise_scale`.
+        """
         h = estimate.hover_thrust
         P = estimate.variance + self.process_noise_per_s * dt_s
         g = self.gravity_m_s2
         thrust_vertical = thrust_normalised * tilt_cos
         predicted = g * (thrust_vertical / h - 1.0)
         H = -g * thrust_vertical / (h * h)
-        R = self.accel_noise_m_s2**2
+        R = (self.accel_noise_m_s2 * max(noise_scale, 1.0)) ** 2
         S = H * P * H + R
         innovation = vertical_accel_m_s2 - predicted
         if innovation * innovation > self.gate_sigma**2 * S or not math.isfinite(innovation):
@@ -99,3 +106,16 @@ class HoverThrustEstimator:
         h_new = min(max(h + K * innovation, self.min_hover_thrust), self.max_hover_thrust)
         P_new = (1.0 - K * H) * P
         return HoverThrustEstimate(hover_thrust=h_new, variance=P_new, innovation_m_s2=innovation)
+
+
+def motion_noise_scale(
+    horizontal_speed_m_s: float,
+    vertical_speed_m_s: float,
+    horizontal_threshold_m_s: float = 2.0,
+    vertical_threshold_m_s: float = 1.0,
+) -> float:
+    """Return the hover-thrust measurement-noise scale for the vehicle's speed (PX4's HTE_VXY_THR,
+    HTE_VZ_THR: 1 below the thresholds, growing by 1 per m/s beyond)."""
+    xy = max(abs(horizontal_speed_m_s) - horizontal_threshold_m_s + 1.0, 1.0)
+    z = max(abs(vertical_speed_m_s) - vertical_threshold_m_s + 1.0, 1.0)
+    return max(xy, z)

@@ -30,19 +30,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from companion import __version__, frames
 from companion.channels import DropOldestQueue
-from companion.config import (
-    Config,
-    attitude_measurement_covariance,
-    ekf_initial_covariance,
-    ekf_settings,
-    hover_thrust_estimator,
-    thrust_map,
-    to_builtins,
-)
+from companion.config import Config, control_law, flight_params, to_builtins
 from companion.control.command import AttitudeThrustCommand
 from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock
 from companion.daemon.control_socket import ControlServer
@@ -51,9 +41,7 @@ from companion.daemon.preflight import check_paths
 from companion.daemon.store import StateStore
 from companion.daemon.untrusted import load_mission_yaml
 from companion.errors import CompanionError, MissionError
-from companion.estimation import EstimatorHealth, ExtendedKalmanFilter
 from companion.executive import (
-    MODE_OFFBOARD,
     Abort,
     Command,
     Decision,
@@ -61,25 +49,20 @@ from companion.executive import (
     FlightState,
     Land,
     LoadPlan,
-    Observation,
-    Plan,
     Request,
     Shutdown,
     Start,
     can_start,
-    step,
 )
+from companion.flight import AutopilotStatus, FlightCore, TickInput, TickOutput
 from companion.flightlog import COLUMNS, FlightLogWriter, new_flight_directory
 from companion.link import create_link
 from companion.link.telemetry import GroundTruth, LandedState
 from companion.link.truth import TruthReceiver
 from companion.log import get_logger
-from companion.messages import AttitudeSample, PositionFix
-from companion.missions import Mission, decode_mission, plan_mission
-from companion.planning.reference import ReferenceSample
+from companion.messages import PositionFix
+from companion.missions import Mission, decode_mission, mission_plan, plan_mission
 from companion.planning.route import Route
-from companion.sim.lockstep import build_law
-from companion.state import EUL, N_STATE, POS, VehicleState
 
 #: Flight states during which a flight log is open.
 _LOGGED = {
@@ -91,22 +74,8 @@ _LOGGED = {
 }
 
 
-#: A camera fix younger than this means fixes are arriving (the estimate's sigma is then judged), s.
-_FRESH_FIX_S = 0.5
-
-
 class DaemonStopped(Exception):  # noqa: N818 - a control-flow signal, not an error
     """Raised inside the TaskGroup once shutdown has finished, to cancel the remaining tasks."""
-
-
-def mission_plan(mission: Mission, route: Route) -> Plan:
-    """Return the executive's plan of a planned mission (its geofence as ENU boxes)."""
-    fence = mission.geofence
-    lo = hi = None
-    if fence is not None:
-        lo = (fence.min_x_m, fence.min_y_m, fence.min_z_m)
-        hi = (fence.max_x_m, fence.max_y_m, fence.max_z_m)
-    return Plan(mission.name, route, lo, hi)
 
 
 def plan_mission_text(text: str, base_dir: Path, source: str = "upload") -> tuple[Mission, Route]:
@@ -122,11 +91,9 @@ def plan_mission_text(text: str, base_dir: Path, source: str = "upload") -> tupl
 
 @dataclass
 class _Latest:
-    """The newest measurement of each kind the loop has used, for the log and the status."""
+    """What the log needs beyond the flight core's output: the truth, and which fix was last used."""
 
-    fix: PositionFix | None = None
     fix_used_s: float = -math.inf
-    attitude: AttitudeSample | None = None
     truth: GroundTruth | None = None
 
 
@@ -154,22 +121,12 @@ class Daemon:
         observer = self.vehicle_clock.observe if self.vehicle_clock is not None and clock is None else None
         self.link = create_link(config.link, self.clock.now, observer)
         self.truth = TruthReceiver(config.link.truth, self.clock.now) if config.link.truth.enabled else None
-        self.law = build_law(config)
-        self.thrust = thrust_map(config)
-        self.hte = hover_thrust_estimator(config)
-        self.hover = self.hte.initial(config.vehicle.hover_thrust)
-        self.hte_on = config.control.hover_thrust_estimator.enabled
-        self.ekf: ExtendedKalmanFilter | None = None
-        self.estimator_resets = 0
-        self._sigma_high_since: float | None = None
+        #: The per-tick flight logic (estimator, executive, setpoint), pure; this class feeds it.
+        self.core = FlightCore(flight_params(config), control_law(config))
         #: The last tick's verdict on the estimate ("": fit to fly on), for ``status``.
         self._problem = "no estimate yet"
-        self._was_landed = True
-        self.R_attitude = attitude_measurement_covariance(config)
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
         self.pending: list[Command] = []
-        self.executive = ExecutiveState()
-        self.params = config.executive.params()
         self.loop_stats = LoopStats()
         self.flight_log: FlightLogWriter | None = None
         self.latest = _Latest()
@@ -294,38 +251,40 @@ class Daemon:
                     self.log.error("shutdown timeout: stopping while the vehicle may still be airborne")
                 raise DaemonStopped
 
+    @property
+    def executive(self) -> ExecutiveState:
+        """Return the mission executive's state (kept by the flight core)."""
+        return self.core.executive
+
     def _tick(self, now: float, due: float, lateness_s: float) -> Decision:
         """Run one control tick; return the executive's decision."""
         work0 = time.perf_counter()
         status = self.link.vehicle_status()
-        state = self._estimate(now)
-        health = self.ekf.health() if self.ekf is not None else None
-        commands = tuple(self.pending)
-        self.pending.clear()
         landed = status.landed_state is LandedState.ON_GROUND or (
             status.landed_state is LandedState.UNDEFINED and not status.armed
         )
-        if self._was_landed and not landed and self.ekf is not None:
-            self.ekf.reset_disturbance(self.config.estimator.initial_sigma.disturbance_m_s2)
-            if self.flight_log is not None:
-                self.flight_log.event(now, "lift-off: disturbance estimate restarted")
-        self._was_landed = landed
-        self._problem = problem = self._estimator_problem(health)
-        obs = Observation(
-            t_s=now,
-            link_ok=status.connected,
-            vehicle_mode=status.mode_name if status.connected else None,
-            armed=status.armed,
-            landed=landed,
-            estimator_ok=not problem,
-            estimator_problem=problem,
-            fix_age_s=health.last_fix_age_s if health is not None else math.inf,
-            position_m=None if state is None else state.position_m,
-            yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
-        )
+        if self.truth is not None:
+            self.latest.truth = self.truth.truth.peek()
+        commands = tuple(self.pending)
+        self.pending.clear()
         previous = self.executive.flight
-        self.executive, decision = step(self.executive, obs, commands, self.params)
+        out = self.core.tick(
+            TickInput(
+                t_s=now,
+                autopilot=AutopilotStatus(status.connected, status.mode_name, status.armed, landed),
+                attitude=self.link.attitude.take(),
+                fixes=tuple(self.fixes.drain()),
+                imu=self.link.imu.take(),
+                commands=commands,
+            )
+        )
+        decision = out.decision
+        self._problem = out.problem
         self._last_decision = decision
+        for note in out.notes:
+            self.log.info("flight core", note=note, state=self.executive.flight.value)
+            if self.flight_log is not None:
+                self.flight_log.event(now, note)
         for text in decision.events:
             self.log.info("executive", transition=text, t_s=round(now, 3))
             if self.flight_log is not None:
@@ -339,159 +298,20 @@ class Daemon:
                 self._requests.put_nowait(request)
             except asyncio.QueueFull:
                 self._requests_dropped += 1
-        if decision.reset_controller:
-            self.law.reset()
-
-        cmd: AttitudeThrustCommand | None = None
-        ref: ReferenceSample | None = None
-        norm = math.nan
-        if decision.stream and decision.reference is not None and state is not None:
-            ref = decision.reference.sample(now + self.law.lookahead_s)
-            cmd = self.law.command(state, ref)
-            norm = self.thrust_map_now().normalise(cmd.thrust_n)
-            self.link.send_setpoint(cmd, norm)
-        self._record_input(now, cmd, norm, status.mode_name)
-        self._update_hover_thrust(now, norm, state)
-        self._log_row(now, due, lateness_s, decision, state, cmd, norm, work0)
-        self._last_cmd, self._last_norm = cmd, norm
+        if out.command is not None:
+            self.link.send_setpoint(out.command, out.thrust_normalised)
+        self._log_row(now, due, lateness_s, out, work0)
         return decision
 
-    def thrust_map_now(self) -> Any:
-        """Return the thrust map with the current hover-thrust estimate."""
-        return self.thrust.with_hover_thrust(self.hover.hover_thrust)
+    @property
+    def ekf(self) -> Any:
+        """Return the flight core's filter (None before the first fix)."""
+        return self.core.ekf
 
-    def _estimate(self, now: float) -> VehicleState | None:
-        """Fuse what arrived since the last tick, in validity-time order, and predict to ``now``."""
-        attitude = self.link.attitude.take()
-        fixes = self.fixes.drain()
-        if attitude is not None:
-            self.latest.attitude = attitude
-        if self.truth is not None:
-            self.latest.truth = self.truth.truth.peek()
-        ekf = self.ekf
-        if ekf is not None and self._needs_reset(ekf):
-            # The gate refuses every fix: the estimate ran away (e.g. touchdown while PX4 flew the landing and
-            # the filter assumed a hover). Off the route, start again from the camera; on it, the executive's
-            # estimator failsafe has already acted.
-            self.log.warning(
-                "estimator reset: camera fixes refused in a row", state=self.executive.flight.value
-            )
-            if self.flight_log is not None:
-                self.flight_log.event(now, "estimator reset: camera fixes refused in a row")
-            self.estimator_resets += 1
-            ekf = self.ekf = None
-        if ekf is None:
-            ekf = self.ekf = self._init_ekf(fixes)
-            if ekf is None:
-                return None
-            fixes = []
-        measurements: list[AttitudeSample | PositionFix] = [*fixes]
-        if attitude is not None:
-            measurements.append(attitude)
-        measurements.sort(key=lambda m: m.t_s)
-        for m in measurements:
-            if isinstance(m, AttitudeSample):
-                ekf.update_attitude(m.t_s, m.euler_rad, m.body_rates_rad_s, self.R_attitude)
-            else:
-                ekf.update_position(m.t_s, m.position_m, m.covariance_m2)
-                self.latest.fix = m
-        ekf.predict(now)
-        return ekf.state()
-
-    def _needs_reset(self, ekf: ExtendedKalmanFilter) -> bool:
-        """Return whether the filter must restart: fixes refused in a row while we are not flying a route."""
-        if self.executive.flight in (FlightState.TAKEOFF, FlightState.ROUTE):
-            return False
-        health = ekf.health()
-        return (not health.finite) or (
-            health.consecutive_position_rejections >= self.config.executive.max_consecutive_rejections
-        )
-
-    def _init_ekf(self, fixes: list[PositionFix]) -> ExtendedKalmanFilter | None:
-        """Return the filter started at the newest fix with the latest attitude (velocity zero, P0 from
-        the config), or None while either is missing."""
-        att = self.latest.attitude
-        if not fixes or att is None:
-            if fixes:
-                self.latest.fix = fixes[-1]
-            return None
-        fix = fixes[-1]
-        self.latest.fix = fix
-        P0 = ekf_initial_covariance(self.config)
-        n = P0.shape[0]
-        x0 = np.zeros(n)
-        x0[POS] = fix.position_m
-        x0[EUL] = att.euler_rad
-        x0[EUL.stop : N_STATE] = frames.euler_rates_from_body_rates(att.euler_rad, att.body_rates_rad_s)
-        t0 = max(fix.t_s, att.t_s)
-        u0 = self._hold_input(att.euler_rad)
-        self.log.info("estimator started", position_m=[round(float(v), 3) for v in fix.position_m])
-        return ExtendedKalmanFilter(ekf_settings(self.config), t0, x0, P0, u0)
-
-    def _hold_input(self, euler: np.ndarray) -> np.ndarray:
-        """Return the input that models 'the autopilot holds this attitude at level thrust'."""
-        m, g = self.config.vehicle.mass_kg, self.config.vehicle.gravity_m_s2
-        tilt = max(math.cos(float(euler[0])) * math.cos(float(euler[1])), 0.2)
-        return np.array([m * g / tilt, float(euler[0]), float(euler[1]), float(euler[2])])
-
-    def _record_input(self, now: float, cmd: AttitudeThrustCommand | None, norm: float, mode: str) -> None:
-        """Tell the EKF what acts on the vehicle: our command in OFFBOARD; otherwise a guess ('attitude
-        held at level thrust') marked unknown, so the filter widens its process noise and the camera fixes
-        carry it through the pilot's or PX4's manoeuvres (a touchdown under LAND, a pilot's POSCTL flight)."""
-        if self.ekf is None:
-            return
-        if cmd is not None and mode == MODE_OFFBOARD:
-            u = np.array([self.thrust_map_now().newtons(norm), cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad])
-            self.ekf.set_input(now, u)
-            return
-        att = self.latest.attitude
-        euler = att.euler_rad if att is not None else self.ekf.state().euler_rad
-        self.ekf.set_input(now, self._hold_input(euler), known=False)
-
-    def _update_hover_thrust(self, now: float, norm: float, state: VehicleState | None) -> None:
-        """Refine the hover thrust from the IMU's vertical acceleration while we command the thrust."""
-        imu = self.link.imu.take()
-        if not self.hte_on or imu is None or state is None or not math.isfinite(norm):
-            return
-        if self.link.vehicle_status().mode_name != MODE_OFFBOARD:
-            return
-        R = frames.rotation_matrix_from_euler(state.euler_rad)
-        accel_up = float((R @ imu.specific_force_flu_m_s2)[2]) - self.config.vehicle.gravity_m_s2
-        tilt_cos = math.cos(float(state.euler_rad[0])) * math.cos(float(state.euler_rad[1]))
-        self.hover = self.hte.update(self.hover, 1.0 / self.link_imu_rate(), accel_up, norm, tilt_cos)
-
-    def link_imu_rate(self) -> float:
-        """Return the expected IMU rate, Hz (the step of the hover-thrust random walk)."""
-        return max(self.config.link.imu_rate_hz, 1.0)
-
-    def _estimator_problem(self, health: EstimatorHealth | None) -> str:
-        """Return why the estimate is unfit to fly on ("" when it is fit: finite, tight enough, fixes not
-        all refused).
-
-        "Tight enough" is judged while fixes arrive, and only a sigma that stays high for
-        ``executive.sigma_grace_s`` counts. During a camera gap the position sigma grows by design
-        (the disturbance states' random walk: ~0.15 m after 1.3 s) and the gap is bounded by
-        ``executive.max_fix_age_s`` instead — judging the sigma there too landed every gap longer than
-        ~1.3 s, whatever max_fix_age_s said.
-        """
-        if health is None:
-            return "no estimate yet"
-        ex = self.config.executive
-        if not health.finite:
-            return "not finite"
-        fresh = health.last_fix_age_s <= _FRESH_FIX_S
-        if fresh and health.position_sigma_m > ex.max_position_sigma_m:
-            if self._sigma_high_since is None:
-                self._sigma_high_since = health.t_s
-            if health.t_s - self._sigma_high_since >= ex.sigma_grace_s:
-                return f"position sigma {health.position_sigma_m:.3f} m > {ex.max_position_sigma_m:g}"
-        else:
-            self._sigma_high_since = None
-        if not fresh and health.last_fix_age_s > ex.max_fix_age_s:
-            return f"no fix for {health.last_fix_age_s:.1f} s"
-        if health.consecutive_position_rejections >= ex.max_consecutive_rejections:
-            return f"{health.consecutive_position_rejections} fixes in a row refused by the gate"
-        return ""
+    @property
+    def hover(self) -> Any:
+        """Return the current hover-thrust estimate."""
+        return self.core.hover
 
     # --- flight log ------------------------------------------------------------------------------------
 
@@ -557,21 +377,12 @@ class Daemon:
         # A snapshot: rows and events still queued here are written by the log's thread before it closes.
         self.log.info("flight log closing", directory=str(log.directory), **log.stats())
 
-    def _log_row(
-        self,
-        now: float,
-        due: float,
-        lateness_s: float,
-        decision: Decision,
-        state: VehicleState | None,
-        cmd: AttitudeThrustCommand | None,
-        norm: float,
-        work0: float,
-    ) -> None:
+    def _log_row(self, now: float, due: float, lateness_s: float, out: TickOutput, work0: float) -> None:
         log = self.flight_log
         if log is None:
             return
         nan3 = (math.nan,) * 3
+        decision, x, cmd, norm = out.decision, out.state, out.command, out.thrust_normalised
         ref = decision.reference.sample(now) if decision.reference is not None else None
         phase = ""
         if self.executive.flight is FlightState.ROUTE and ref is not None:
@@ -585,7 +396,7 @@ class Daemon:
             true_e = tuple(frames.euler_from_quaternion(truth.attitude_wxyz)) if 0.0 <= dt < 0.2 else nan3
         else:
             true_p = true_v = true_e = nan3
-        fix = self.latest.fix
+        fix = self.core.latest_fix
         fix_p = tuple(fix.position_m) if fix is not None else nan3
         fix_age = now - fix.t_s if fix is not None else math.nan
         latency = pipeline = math.nan
@@ -596,8 +407,7 @@ class Daemon:
             if delivered is not None:
                 pipeline = (sent - delivered) * 1000.0  # frame handed over -> command: what the daemon adds
             self.latest.fix_used_s = fix.t_s
-        att = self.latest.attitude
-        x = state
+        att = self.core.latest_attitude
         w = tuple(x.disturbance_m_s2) if x is not None else nan3
         row = (
             now,
@@ -621,11 +431,12 @@ class Daemon:
             *((cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad) if cmd is not None else nan3),
             cmd.thrust_n if cmd is not None else math.nan,
             norm,
-            self.hover.hover_thrust,
+            self.core.hover.hover_thrust,
             lateness_s * 1000.0,
             (time.perf_counter() - work0) * 1000.0,
             latency,
             pipeline,
+            out.kind.value,
         )
         assert len(row) == len(COLUMNS)
         log.row(row)
@@ -801,9 +612,10 @@ class Daemon:
                 "problem": self._problem,
                 "fix_age_s": None if health is None else round(health.last_fix_age_s, 3),
                 "health": None if health is None else {k: v for k, v in asdict(health).items()},
-                "hover_thrust": self.hover.hover_thrust,
+                "hover_thrust": self.core.hover.hover_thrust,
                 "states": None if self.ekf is None else self.ekf.n,
-                "resets": self.estimator_resets,
+                "resets": self.core.estimator_resets,
+                "airborne": self.core.airborne,
             },
             "vision": None if self.vision_counters is None else asdict(self.vision_counters),
             "camera_faults": None if self.camera_faults is None else self.camera_faults.stats(),

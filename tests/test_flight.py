@@ -1,0 +1,136 @@
+"""The daemon's per-tick flight core, flown whole in lockstep against the PX4-like vehicle (no sockets).
+
+The take-off test flies many take-offs with seeds and pipeline timings varied: one in three failing
+("estimator unhealthy (10 fixes in a row refused by the gate)") was invisible to a suite that took off a few
+times per run.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import control_law, flight_params, load_config
+from companion.executive import FlightState, LoadPlan, Start
+from companion.flight import AutopilotStatus, FlightCore, SetpointKind, TickInput
+from companion.messages import AttitudeSample, PositionFix
+from companion.missions import load_and_plan, mission_plan
+from companion.sim.flight import FlightSimResult, PipelineTiming, fly
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
+N_TAKEOFFS = 30
+
+
+def _timing(seed: int) -> PipelineTiming:
+    """Return the pipeline timing of take-off ``seed``: camera latency, tick lateness and stalls varied."""
+    rng = np.random.default_rng(1000 + seed)
+    lo = float(rng.uniform(0.05, 0.10))
+    return PipelineTiming(
+        fix_latency_s=(lo, lo + float(rng.uniform(0.05, 0.10))),
+        tick_lateness_s=float(rng.uniform(0.0005, 0.004)),
+        late_fraction=float(rng.uniform(0.02, 0.2)),
+        late_s=float(rng.uniform(0.005, 0.02)),
+        stall_probability=float(rng.uniform(0.0, 0.006)),
+        stall_s=float(rng.uniform(0.03, 0.1)),
+    )
+
+
+def _take_off(seed: int) -> FlightSimResult:
+    scenario = "sih-quad" if seed % 3 == 2 else "paper-fig4"  # the PX4-like vehicle too (1 kg, 50 ms delay)
+    return fly(scenario, SHORT_HOP, seed=seed, timing=_timing(seed), stop_at_route=True, timeout_s=40.0)
+
+
+@pytest.mark.slow
+def test_that_every_one_of_thirty_take_offs_with_varied_seeds_and_timing_reaches_the_route() -> None:
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(_take_off, range(N_TAKEOFFS)))
+    failed = [(seed, r.outcome) for seed, r in enumerate(results) if not r.reached_route]
+    assert not failed, f"{len(failed)} of {N_TAKEOFFS} take-offs never reached the route: {failed}"
+    for seed, r in enumerate(results):
+        tr = r.trace
+        grounded = np.isin(tr["kind"], [SetpointKind.IDLE.value, SetpointKind.LIFT_OFF.value])
+        assert grounded.any(), f"seed {seed}: the take-off never went through the ground phases"
+        # The vehicle leaves the ground level: no tilt is commanded while it stands on it.
+        assert np.all(np.abs(tr["cmd"][grounded]) == 0.0), f"seed {seed}: tilt commanded on the ground"
+        # And it leaves it where it stood: the lift-off drifts no more than a few centimetres.
+        route_start = int(np.argmax(tr["state"] == FlightState.ROUTE.value))
+        drift = np.linalg.norm(tr["true"][:route_start, :2] - tr["true"][0, :2], axis=1)
+        assert float(np.max(drift[tr["t"][:route_start] < r.first("at the route's start") - 2.0])) < 0.1
+
+
+@pytest.mark.slow
+def test_that_the_hover_thrust_estimate_learns_nothing_on_the_ground_and_the_truth_in_the_air() -> None:
+    # The configured hover thrust (0.45) is wrong: the vehicle hovers at 0.5. On the ground the legs carry
+    # what the thrust does not, which must not be learnt; in the air the estimate must find the truth.
+    r = fly("paper-fig4", SHORT_HOP, seed=7, overrides=["vehicle.hover_thrust=0.45"], timeout_s=60.0)
+    assert r.completed, r.outcome
+    tr = r.trace
+    first_air = int(np.argmax(tr["airborne"]))
+    assert np.all(tr["hover"][:first_air] == 0.45)
+    assert abs(float(tr["hover"][-200]) - 0.5) < 0.02  # learnt on the route
+
+
+def _status(mode: str, armed: bool, landed: bool) -> AutopilotStatus:
+    return AutopilotStatus(link_ok=True, mode=mode, armed=armed, landed=landed)
+
+
+def test_that_engaging_streams_idle_on_the_ground_but_a_holding_command_in_the_air() -> None:
+    m, route = load_and_plan(SHORT_HOP)
+    for landed, expected in ((True, SetpointKind.IDLE), (False, SetpointKind.TRACK)):
+        config = load_config(overrides=["executive.engage=pilot"])
+        core = FlightCore(flight_params(config), control_law(config))
+        z = 0.0 if landed else 1.0
+        kinds, commands = [], []
+        for k in range(200):
+            t = k * 0.01
+            fixes = ()
+            if k % 5 == 0:
+                fixes = (PositionFix(t, np.array([0.0, 0.0, z]), np.eye(3) * 1e-4),)
+            att = AttitudeSample(t, np.zeros(3), np.zeros(3)) if k % 2 == 0 else None
+            cmds: tuple[LoadPlan | Start, ...] = ()
+            if k == 1:
+                cmds = (LoadPlan(mission_plan(m, route)),)
+            if k == 100:
+                cmds = (Start(),)
+            out = core.tick(TickInput(t, _status("POSCTL", True, landed), att, fixes, None, cmds))
+            if out.decision.stream:
+                kinds.append(out.kind)
+                commands.append(out.command)
+        assert kinds and set(kinds) == {expected}
+        if expected is SetpointKind.IDLE:
+            # Level, minimum thrust: what PX4 flies on the ground if it enters OFFBOARD before we know it.
+            assert all(c is not None and c.roll_rad == 0.0 and c.pitch_rad == 0.0 for c in commands)
+            assert all(c is not None and c.thrust_n == core.params.thrust.min_thrust_n for c in commands)
+        else:
+            # In the air (the pilot flew it up): a hold around the estimate, with hover thrust.
+            hover_n = core.params.ekf.model.mass_kg * core.params.ekf.model.gravity_m_s2
+            assert all(c is not None and abs(c.thrust_n - hover_n) < 0.2 * hover_n for c in commands)
+
+
+def test_that_the_velocity_is_held_at_zero_while_landed_and_not_taking_off() -> None:
+    config = load_config()
+    rng = np.random.default_rng(2)
+    peaks = {}
+    for sigma in (0.0, 0.05):
+        params = replace(flight_params(config), zero_velocity_sigma_m_s=sigma)
+        core = FlightCore(params, control_law(config))
+        speeds = []
+        for k in range(400):
+            t = k * 0.01
+            fixes = ()
+            if k % 5 == 0:  # 4 m below the camera: 1 cm lateral, 4 cm range noise
+                noise = rng.standard_normal(3) * [0.01, 0.01, 0.04]
+                fixes = (PositionFix(t - 0.1, noise, np.diag([0.01, 0.01, 0.04]) ** 2),)
+            att = AttitudeSample(t, np.zeros(3), np.zeros(3)) if k % 2 == 0 else None
+            out = core.tick(TickInput(t, _status("AUTO.LOITER", False, True), att, fixes))
+            if out.state is not None and k > 100:
+                speeds.append(float(np.linalg.norm(out.state.velocity_m_s)))
+        peaks[sigma] = max(speeds)
+    assert peaks[0.05] < 0.05 < peaks[0.0], peaks  # without it the fixes' noise reads as motion
+    assert math.isfinite(peaks[0.0])
