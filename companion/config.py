@@ -174,6 +174,8 @@ class ExecutiveConfig(Section, frozen=True):
     max_position_sigma_m: Positive = 0.15
     #: ... or after this many camera fixes in a row refused by the gate.
     max_consecutive_rejections: Annotated[int, msgspec.Meta(ge=1)] = 10
+    #: ... or when the newest autopilot attitude fused is older than this (the telemetry went stale), s.
+    max_attitude_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     #: The position sigma must stay above max_position_sigma_m this long before it counts, s (a blip between
     #: two slow fixes on the ground, 4 m from the camera, must not abort a start).
     sigma_grace_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3
@@ -307,6 +309,39 @@ class LinkFaultsConfig(Section, frozen=True):
     corrupt_bytes: Annotated[int, msgspec.Meta(ge=1, le=255)] = 1
 
 
+#: PX4 v1.16's onboard-link streams (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) that the daemon never reads.
+DEFAULT_STOP_STREAMS: tuple[str, ...] = (
+    "ATTITUDE_QUATERNION",
+    "LOCAL_POSITION_NED",
+    "ODOMETRY",
+    "GLOBAL_POSITION_INT",
+    "ALTITUDE",
+    "ATTITUDE_TARGET",
+    "POSITION_TARGET_LOCAL_NED",
+    "POSITION_TARGET_GLOBAL_INT",
+    "NAV_CONTROLLER_OUTPUT",
+    "RC_CHANNELS",
+    "SERVO_OUTPUT_RAW",
+    "VFR_HUD",
+    "WIND_COV",
+    "DISTANCE_SENSOR",
+    "OPTICAL_FLOW_RAD",
+    "GIMBAL_DEVICE_SET_ATTITUDE",
+    "ORBIT_EXECUTION_STATUS",
+    "RAW_RPM",
+    "DEBUG",
+    "DEBUG_VECT",
+    "DEBUG_FLOAT_ARRAY",
+    "NAMED_VALUE_FLOAT",
+)
+
+
+#: Streams the daemon reads whatever the attitude message (the clock follows ATTITUDE).
+_NEVER_STOPPED = frozenset(
+    {"HEARTBEAT", "ATTITUDE", "HIGHRES_IMU", "EXTENDED_SYS_STATE", "SYS_STATUS", "TIMESYNC"}
+)
+
+
 class LinkConfig(Section, frozen=True):
     """The MAVLink link to PX4."""
 
@@ -325,6 +360,10 @@ class LinkConfig(Section, frozen=True):
     imu_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=500.0)] = 50.0
     setpoint_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3
     stall_action: Literal["land", "none"] = "land"
+    #: PX4 streams ~700 messages/s on its onboard link; these the daemon never reads, so it asks PX4 to stop
+    #: them on every connection (MAV_CMD_SET_MESSAGE_INTERVAL -1). Messages that still arrive without a
+    #: reader are skipped unparsed. The configured attitude_message is never stopped.
+    stop_streams: tuple[str, ...] = DEFAULT_STOP_STREAMS
     signing: SigningConfig = SigningConfig()
     vision: VisionForwardConfig = VisionForwardConfig()
     truth: TruthConfig = TruthConfig()
@@ -341,6 +380,20 @@ class LinkConfig(Section, frozen=True):
                 raise ValueError(f"{key}: {exc}") from None
         if self.faults.enabled and self.backend != "pymavlink":
             raise ValueError("faults: fault injection needs the pymavlink backend (MAVSDK owns its sockets)")
+        from companion.link.codec import dialect
+
+        for i, name in enumerate(self.stop_streams):
+            if not isinstance(getattr(dialect, f"MAVLINK_MSG_ID_{name}", None), int):
+                raise ValueError(f"stop_streams[{i}]: {name!r} is not a MAVLink message name")
+            if name in (
+                "HEARTBEAT",
+                "ATTITUDE",
+                "HIGHRES_IMU",
+                "EXTENDED_SYS_STATE",
+                "SYS_STATUS",
+                "TIMESYNC",
+            ):
+                raise ValueError(f"stop_streams[{i}]: {name} is read by the daemon; it cannot be stopped")
 
 
 # --- estimator ---------------------------------------------------------------------------------------
@@ -740,6 +793,7 @@ def flight_params(config: Config) -> FlightParams:
         disturbance_sigma_m_s2=config.estimator.initial_sigma.disturbance_m_s2,
         max_position_sigma_m=ex.max_position_sigma_m,
         max_consecutive_rejections=ex.max_consecutive_rejections,
+        max_attitude_age_s=ex.max_attitude_age_s,
         sigma_grace_s=ex.sigma_grace_s,
         lift_off_height_m=ex.lift_off_height_m,
         hte_min_height_m=config.control.hover_thrust_estimator.min_height_m,

@@ -85,6 +85,8 @@ class FlightParams:
     disturbance_sigma_m_s2: float
     max_position_sigma_m: float = 0.15
     max_consecutive_rejections: int = 10
+    #: The autopilot's attitude is stale (the link fell behind, or it stopped) beyond this age, s.
+    max_attitude_age_s: float = 0.5
     sigma_grace_s: float = 0.3
     #: The vehicle is in the air once the estimate is this far above where it stood, m (and PX4 no longer
     #: reports it landed: either makes it airborne for the setpoint; both for the estimators).
@@ -303,6 +305,9 @@ class FlightCore:
             self._sigma_high_since = None
         if not fresh and health.last_fix_age_s > p.executive.max_fix_age_s:
             return f"no fix for {health.last_fix_age_s:.1f} s"
+        if health.last_attitude_age_s > p.max_attitude_age_s:
+            # A stale input, not a filter failure: say so (the link fell behind, or PX4 stopped streaming).
+            return f"autopilot attitude stale ({health.last_attitude_age_s:.2f} s old)"
         if health.consecutive_position_rejections >= p.max_consecutive_rejections:
             return f"{health.consecutive_position_rejections} fixes in a row refused by the gate"
         return ""

@@ -71,6 +71,7 @@ COLUMNS: tuple[str, ...] = (
     "latency_ms",
     "pipeline_ms",
     "setpoint",
+    "att_age_ms",
 )
 _STRING_COLUMNS = {"state", "phase", "setpoint"}
 

@@ -142,6 +142,7 @@ executive:                    # the mission state machine (companion/executive.p
   max_fix_age_s: 2.5          # failsafe when the last camera fix is older, s (shorter gaps are flown on prediction)
   max_position_sigma_m: 0.15  # the estimate is unfit to fly on beyond this position sigma (largest axis), m
   max_consecutive_rejections: 10   # ... or after this many camera fixes in a row refused by the gate
+  max_attitude_age_s: 0.5     # ... or when the newest autopilot attitude fused is older than this (stale telemetry), s
   sigma_grace_s: 0.3          # the position sigma must stay above max_position_sigma_m this long before it counts, s
   lift_off_height_m: 0.1      # taking off, the vehicle counts as in the air (tilt commanded, disturbance restarted) this far above its ground, m
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
@@ -164,6 +165,29 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
   imu_rate_hz: 50.0           # HIGHRES_IMU rate requested on connect, Hz (0: leave PX4's rate)
   setpoint_timeout_s: 0.3     # watchdog: no setpoint from the controller for this long in OFFBOARD -> stall_action, s (0: off)
   stall_action: land          # land: command AUTO.LAND (and stop MAVSDK's re-sending) | none: rely on PX4's COM_OF_LOSS_T
+  stop_streams:               # PX4 onboard streams the daemon never reads: stopped on connect (SET_MESSAGE_INTERVAL -1); [] keeps PX4's
+    - ATTITUDE_QUATERNION     #   (never the attitude_message in use; ATTITUDE, HIGHRES_IMU, HEARTBEAT, EXTENDED_SYS_STATE, SYS_STATUS, TIMESYNC cannot be listed)
+    - LOCAL_POSITION_NED
+    - ODOMETRY
+    - GLOBAL_POSITION_INT
+    - ALTITUDE
+    - ATTITUDE_TARGET
+    - POSITION_TARGET_LOCAL_NED
+    - POSITION_TARGET_GLOBAL_INT
+    - NAV_CONTROLLER_OUTPUT
+    - RC_CHANNELS
+    - SERVO_OUTPUT_RAW
+    - VFR_HUD
+    - WIND_COV
+    - DISTANCE_SENSOR
+    - OPTICAL_FLOW_RAD
+    - GIMBAL_DEVICE_SET_ATTITUDE
+    - ORBIT_EXECUTION_STATUS
+    - RAW_RPM
+    - DEBUG
+    - DEBUG_VECT
+    - DEBUG_FLOAT_ARRAY
+    - NAMED_VALUE_FLOAT
   signing:                    # MAVLink 2 message signing: sign outgoing, refuse unsigned incoming
     key_file: ""              # file holding the 32-byte key (raw or 64 hex chars), mode 600; empty: signing off
     link_id: 0                # signing link id (0-255)

@@ -194,3 +194,47 @@ def test_that_pack_and_parse_are_inverse_for_random_attitudes() -> None:
     out = rx.feed(data)
     got = np.array([[m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed] for m in out])
     assert np.array_equal(got.astype(np.float32), values)
+
+
+def test_that_messages_nobody_reads_are_skipped_unparsed_and_the_read_ones_still_arrive() -> None:
+    tx = MavlinkCodec(1, 1)
+    wanted = frozenset({dialect.MAVLINK_MSG_ID_ATTITUDE})
+    rx = MavlinkCodec(1, 191, wanted=wanted)
+    # PX4 packs several messages into one datagram: skipped ones must not swallow the ones behind them.
+    odometry = dialect.MAVLink_local_position_ned_message(5, 1.0, 2.0, 3.0, 0.1, 0.2, 0.3)
+    datagram = tx.pack(odometry) + attitude_frame(tx, 7) + tx.pack(odometry) + attitude_frame(tx, 8)
+    out = rx.feed(datagram, datagram=True)
+    assert [m.time_boot_ms for m in out] == [7, 8]
+    assert rx.counters.skipped == 2 and rx.counters.frames_ok == 2
+    assert rx.counters.garbage_bytes == 0 and rx.counters.truncated == 0
+
+
+def test_that_a_connection_asks_for_the_streams_it_reads_and_stops_the_ones_it_does_not() -> None:
+    from companion.config import load_config
+    from companion.link.mavlink_link import stream_requests
+
+    config = load_config().link
+    requests = stream_requests(config)
+    assert requests[:2] == [
+        (dialect.MAVLINK_MSG_ID_ATTITUDE, 50.0),
+        (dialect.MAVLINK_MSG_ID_HIGHRES_IMU, 50.0),
+    ]
+    stopped = {msg_id for msg_id, rate in requests if rate == 0.0}
+    assert (
+        dialect.MAVLINK_MSG_ID_ODOMETRY in stopped and dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in stopped
+    )
+    # The attitude message in use is never stopped, even when the stop list names it.
+    quat = load_config(overrides=["link.attitude_message=ATTITUDE_QUATERNION"]).link
+    q_requests = stream_requests(quat)
+    assert q_requests[0] == (dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 50.0)
+    assert (dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0.0) not in q_requests
+
+
+def test_that_a_stop_list_naming_an_unknown_or_needed_message_is_refused_naming_the_entry() -> None:
+    from companion.config import load_config
+    from companion.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"stop_streams\[1\]: 'NOT_A_MESSAGE'"):
+        load_config(overrides=["link.stop_streams=[ODOMETRY, NOT_A_MESSAGE]"])
+    with pytest.raises(ConfigError, match=r"stop_streams\[0\]: HEARTBEAT is read by the daemon"):
+        load_config(overrides=["link.stop_streams=[HEARTBEAT]"])

@@ -437,6 +437,7 @@ class Daemon:
             latency,
             pipeline,
             out.kind.value,
+            (now - att.t_s) * 1000.0 if att is not None else math.nan,
         )
         assert len(row) == len(COLUMNS)
         log.row(row)

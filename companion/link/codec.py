@@ -58,6 +58,10 @@ class ParseCounters:
     malformed: int = 0
     unsigned_rejected: int = 0
     bad_signature: int = 0
+    #: Well-framed messages of ids nobody reads (MavlinkCodec's ``wanted``), skipped without decoding.
+    skipped: int = 0
+    #: Latest-wins messages skipped undecoded because a newer one of the same id came in the same batch.
+    superseded: int = 0
     by_name: Counter[str] = field(default_factory=Counter)
 
     def as_dict(self) -> dict[str, int]:
@@ -72,6 +76,8 @@ class ParseCounters:
             "malformed": self.malformed,
             "unsigned_rejected": self.unsigned_rejected,
             "bad_signature": self.bad_signature,
+            "skipped": self.skipped,
+            "superseded": self.superseded,
         }
 
 
@@ -126,7 +132,11 @@ class MavlinkCodec:
         signing_key: bytes | None = None,
         link_id: int = 0,
         accept_unsigned: frozenset[int] = frozenset(),
+        wanted: frozenset[int] | None = None,
     ) -> None:
+        #: Message ids to decode (None: all); others are skipped unparsed and counted (``skipped``): decoding
+        #: is most of the receive path's cost, and PX4 streams many messages a companion never reads.
+        self.wanted = wanted
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True
         self._buf = bytearray()
@@ -172,11 +182,37 @@ class MavlinkCodec:
 
     # --- incoming ------------------------------------------------------------------------------------
 
-    def feed(self, data: bytes, *, datagram: bool = False) -> list[MavlinkMessage]:
+    def feed_latest(self, datagrams: list[bytes], latest_only: frozenset[int]) -> list[MavlinkMessage]:
+        """Return the messages of a batch of datagrams (everything that waited in the socket), in order,
+        decoding of each id in ``latest_only`` only its newest frame (the others are counted as superseded).
+
+        A receive path that fell behind must not work through its backlog of stale telemetry: only the
+        newest attitude is worth its decode, while every COMMAND_ACK still counts.
+        """
+        headers = [_frame_headers(d) for d in datagrams]
+        newest: dict[int, tuple[int, int]] = {}
+        for di, frames in enumerate(headers):
+            for offset, msg_id in frames:
+                if msg_id in latest_only:
+                    newest[msg_id] = (di, offset)
+        out: list[MavlinkMessage] = []
+        for di, data in enumerate(datagrams):
+            stale = {
+                offset
+                for offset, msg_id in headers[di]
+                if msg_id in latest_only and newest[msg_id] != (di, offset)
+            }
+            out += self.feed(data, datagram=True, superseded=stale)
+        return out
+
+    def feed(
+        self, data: bytes, *, datagram: bool = False, superseded: set[int] | None = None
+    ) -> list[MavlinkMessage]:
         """Return the messages completed by ``data``.
 
         ``datagram=True`` (UDP) treats ``data`` as self-contained: a frame cut off at its end is counted
         as truncated and dropped instead of waiting for more bytes (the next datagram starts afresh).
+        ``superseded``: offsets in ``data`` (a datagram) of frames to skip undecoded (see feed_latest).
         """
         self.counters.bytes_in += len(data)
         buf = self._buf
@@ -211,10 +247,15 @@ class MavlinkCodec:
                 total = _HEADER_V1 + buf[i + 1] + 2
             if n - i < total:
                 break
-            frame = bytearray(buf[i : i + total])
-            msg = self._decode(frame)
-            if msg is _UNKNOWN:
-                c.unknown_id += 1
+            stale = superseded is not None and i in superseded
+            msg = _SUPERSEDED if stale else self._decode(bytearray(buf[i : i + total]))
+            if msg is _UNKNOWN or msg is _SKIPPED or msg is _SUPERSEDED:
+                if msg is _UNKNOWN:
+                    c.unknown_id += 1
+                elif msg is _SKIPPED:
+                    c.skipped += 1
+                else:
+                    c.superseded += 1
                 end = i + total
                 # Trust the claimed length only when it lands on the next frame start (or the end).
                 pos = end if end == n or buf[end] in (_STX_V1, _STX_V2) else i + 1
@@ -239,6 +280,8 @@ class MavlinkCodec:
         msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == _STX_V2 else frame[5]
         if msg_id not in mavlink2.mavlink_map:
             return _UNKNOWN
+        if self.wanted is not None and msg_id not in self.wanted:
+            return _SKIPPED
         try:
             msg = self._mav.decode(frame)
         except mavlink2.MAVError as exc:
@@ -272,3 +315,29 @@ class _Unknown:
 
 
 _UNKNOWN: Any = _Unknown()
+_SKIPPED: Any = _Unknown()
+_SUPERSEDED: Any = _Unknown()
+
+
+def _frame_headers(data: bytes) -> list[tuple[int, int]]:
+    """Return (offset, message id) of the frames a datagram appears to hold, by their headers alone.
+
+    No CRC is checked: this only chooses which frames are worth decoding; the decoder still checks every
+    frame it decodes, and a frame skipped here is skipped only if the real framing finds it at that offset.
+    """
+    out: list[tuple[int, int]] = []
+    pos, n = 0, len(data)
+    while pos + _HEADER_V1 <= n:
+        stx = data[pos]
+        if stx == _STX_V2 and pos + _HEADER_V2 <= n:
+            plen, incompat = data[pos + 1], data[pos + 2]
+            msg_id = data[pos + 7] | (data[pos + 8] << 8) | (data[pos + 9] << 16)
+            total = _HEADER_V2 + plen + 2 + (_SIGNATURE_LEN if incompat & _IFLAG_SIGNED else 0)
+        elif stx == _STX_V1:
+            msg_id = data[pos + 5]
+            total = _HEADER_V1 + data[pos + 1] + 2
+        else:
+            break  # not where a frame starts: leave the rest to the real parser
+        out.append((pos, msg_id))
+        pos += total
+    return out

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from companion.config import LinkFaultsConfig
-from companion.link.transport import ReceiveCallback, Transport, TransportCounters
+from companion.link.transport import BatchCallback, ReceiveCallback, Transport, TransportCounters
 
 #: A held-back packet is released after this long when no other packet follows, s.
 _HOLD_RELEASE_S = 0.05
@@ -155,8 +155,9 @@ class FaultyTransport:
         """Return whether the wrapped transport has a peer."""
         return self.inner.connected
 
-    async def open(self, on_receive: ReceiveCallback) -> None:
-        """Open the wrapped transport; received packets pass through the rx faults first."""
+    async def open(self, on_receive: ReceiveCallback, on_batch: BatchCallback | None = None) -> None:
+        """Open the wrapped transport; received packets pass through the rx faults first, one by one (each
+        has its own fate and delay; ``on_batch`` is not used)."""
         self._on_receive = on_receive
         await self.inner.open(self._received)
 

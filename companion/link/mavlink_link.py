@@ -1,6 +1,10 @@
 """The pymavlink backend of :class:`~companion.link.base.Link`: transport + sans-IO codec + PX4 rules.
 
 Receive path (in the event loop, no queue): transport callback -> codec -> typed telemetry -> mailboxes.
+Over UDP everything that waited in the socket arrives as one batch, of which only the newest frame of each
+latest-wins stream is decoded (``_LATEST_ONLY``): a receive path that fell behind catches up at once on
+fresh telemetry instead of feeding the estimator samples hundreds of milliseconds old (which is what lost
+take-offs when the daemon was short of CPU: the attitude it fused lagged the vehicle by 80-860 ms).
 Background (``run``): companion HEARTBEAT at ``heartbeat_hz``, link-loss detection, COMMAND_LONG
 retransmission, stream-rate requests on every (re)connection, the setpoint watchdog, TIMESYNC replies.
 """
@@ -49,6 +53,32 @@ _HOUSEKEEPING_PERIOD_S = 0.02
 #: A telemetry sample mapped later than its arrival by more than this carries a bad stamp, s.
 _FUTURE_TOLERANCE_S = 0.01
 _ATTITUDE_FIELDS = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+#: The messages this link reads (``_on_message``); every other id is skipped by the codec without decoding.
+_READ_MESSAGES = (
+    "HEARTBEAT",
+    "ATTITUDE",
+    "ATTITUDE_QUATERNION",
+    "HIGHRES_IMU",
+    "LOCAL_POSITION_NED",
+    "SYS_STATUS",
+    "EXTENDED_SYS_STATE",
+    "COMMAND_ACK",
+    "TIMESYNC",
+)
+#: Streams where only the newest sample matters (everything else, e.g. COMMAND_ACK, is decoded in full).
+_LATEST_ONLY = frozenset(
+    getattr(dialect, f"MAVLINK_MSG_ID_{name}")
+    for name in (
+        "HEARTBEAT",
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "HIGHRES_IMU",
+        "LOCAL_POSITION_NED",
+        "SYS_STATUS",
+        "EXTENDED_SYS_STATE",
+        "TIMESYNC",
+    )
+)
 _QUATERNION_FIELDS = ("q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed")
 
 
@@ -71,7 +101,11 @@ class MavlinkLink:
         self._transport: Transport = FaultyTransport(raw, config.faults) if config.faults.enabled else raw
         key = load_signing_key(Path(config.signing.key_file)) if config.signing.key_file else None
         self.codec = MavlinkCodec(
-            config.system_id, config.component_id, signing_key=key, link_id=config.signing.link_id
+            config.system_id,
+            config.component_id,
+            signing_key=key,
+            link_id=config.signing.link_id,
+            wanted=frozenset(getattr(dialect, f"MAVLINK_MSG_ID_{name}") for name in _READ_MESSAGES),
         )
         self.attitude: LatestMailbox[AttitudeSample] = LatestMailbox("attitude")
         self.imu: LatestMailbox[ImuSample] = LatestMailbox("imu")
@@ -97,13 +131,16 @@ class MavlinkLink:
         self.timesync_replies = 0
         #: Telemetry samples dropped: non-finite values or an outlier timestamp.
         self.telemetry_rejected = 0
+        #: SET_MESSAGE_INTERVAL requests still to send on this connection, and PX4's answers by message id.
+        self._stream_requests: list[tuple[int, float]] = []
+        self.stream_results: dict[int, CommandResult] = {}
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
     async def run(self) -> None:
         """Open the transport and do the background work until cancelled."""
         try:
-            await self._transport.open(self._on_bytes)
+            await self._transport.open(self._on_bytes, self._on_batch)
         except BaseException as exc:
             self._error = exc
             self._connected_event.set()
@@ -146,6 +183,11 @@ class MavlinkLink:
     def _on_bytes(self, data: bytes) -> None:
         now = self.clock()
         for msg in self.codec.feed(data, datagram=self._transport.datagram):
+            self._on_message(msg, now)
+
+    def _on_batch(self, datagrams: list[bytes]) -> None:
+        now = self.clock()
+        for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             self._on_message(msg, now)
 
     def _on_message(self, msg: MavlinkMessage, now: float) -> None:
@@ -250,20 +292,24 @@ class MavlinkLink:
             self._start_command(px4.land_command())
 
     def _request_streams(self) -> None:
-        att_id = (
-            dialect.MAVLINK_MSG_ID_ATTITUDE
-            if self.config.attitude_message == "ATTITUDE"
-            else dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-        )
-        if self.config.attitude_rate_hz > 0.0:
-            self._start_command(px4.set_message_interval_command(att_id, self.config.attitude_rate_hz))
-        if self.config.imu_rate_hz > 0.0:
-            # One SET_MESSAGE_INTERVAL at a time per MAV_CMD id: queue the IMU one behind the attitude one.
-            asyncio.get_running_loop().call_later(
-                0.05,
-                self._start_command,
-                px4.set_message_interval_command(dialect.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz),
-            )
+        """Queue the stream-rate requests of a (re)connection: the ones we read at our rates, the ones we
+        never read stopped. MAVLink allows one outstanding command per MAV_CMD id, so they go one by one
+        (the next when the previous is answered or timed out): see ``_next_stream_request``."""
+        self._stream_requests = stream_requests(self.config)
+        self._next_stream_request()
+
+    def _next_stream_request(self) -> None:
+        if not self._stream_requests or not self._transport.connected:
+            return
+        msg_id, rate = self._stream_requests.pop(0)
+        fut = self._start_command(px4.set_message_interval_command(msg_id, rate))
+        fut.add_done_callback(lambda f: self._stream_request_done(msg_id, f))
+
+    def _stream_request_done(self, msg_id: int, fut: asyncio.Future[CommandResult]) -> None:
+        result = fut.result()
+        self.stream_results[msg_id] = result
+        if result is not CommandResult.CANCELLED:
+            self._next_stream_request()
 
     # --- commands ------------------------------------------------------------------------------------------
 
@@ -367,12 +413,32 @@ class MavlinkLink:
             timesync_replies=self.timesync_replies,
             telemetry_rejected=self.telemetry_rejected,
             clock_outliers=self._remote_clock.outliers,
+            receive_batches=getattr(self._transport, "batches", 0),
+            receive_max_batch=getattr(self._transport, "max_batch", 0),
+            streams_configured=sum(1 for r in self.stream_results.values() if r.ok),
+            streams_refused=sum(1 for r in self.stream_results.values() if not r.ok),
         )
         for box in (self.attitude, self.imu, self.status, self.battery, self.local_position):
             out[f"mailbox_{box.name}_drops"] = box.drops
         if isinstance(self._transport, FaultyTransport):
             out.update(self._transport.stats())
         return out
+
+
+def stream_requests(config: LinkConfig) -> list[tuple[int, float]]:
+    """Return the (message id, rate Hz; 0 = stop) requests of a connection: attitude and IMU at the
+    configured rates first, then every stream in ``stop_streams`` except the attitude message in use."""
+    out: list[tuple[int, float]] = []
+    att_id = getattr(dialect, f"MAVLINK_MSG_ID_{config.attitude_message}")
+    if config.attitude_rate_hz > 0.0:
+        out.append((att_id, config.attitude_rate_hz))
+    if config.imu_rate_hz > 0.0:
+        out.append((dialect.MAVLINK_MSG_ID_HIGHRES_IMU, config.imu_rate_hz))
+    for name in config.stop_streams:
+        msg_id = getattr(dialect, f"MAVLINK_MSG_ID_{name}")
+        if msg_id != att_id:
+            out.append((msg_id, 0.0))
+    return out
 
 
 def vision_message(fix: PositionFix, kind: str) -> MavlinkMessage:

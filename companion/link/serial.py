@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 
 from companion.errors import LinkError
-from companion.link.transport import ReceiveCallback, TransportCounters
+from companion.link.transport import BatchCallback, ReceiveCallback, TransportCounters
 
 #: Above this many unsent bytes, sends are dropped (about 0.7 s of a 921600 baud UART).
 MAX_WRITE_BUFFER_BYTES = 65536
@@ -41,8 +41,9 @@ class SerialTransport:
         self._on_receive: ReceiveCallback | None = None
         self._lost = False
 
-    async def open(self, on_receive: ReceiveCallback) -> None:
-        """Open the port (8N1, no flow control)."""
+    async def open(self, on_receive: ReceiveCallback, on_batch: BatchCallback | None = None) -> None:
+        """Open the port (8N1, no flow control); chunks go to ``on_receive`` as they come (a byte stream
+        has no backlog of datagrams to batch: ``on_batch`` is not used)."""
         import serial_asyncio_fast
 
         self._on_receive = on_receive

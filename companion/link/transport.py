@@ -17,6 +17,8 @@ from typing import Literal, Protocol
 from companion.errors import LinkError
 
 ReceiveCallback = Callable[[bytes], None]
+#: Called with every datagram that waited in the socket, at once (transports that can: UDP).
+BatchCallback = Callable[[list[bytes]], None]
 
 
 @dataclass(frozen=True)
@@ -91,8 +93,9 @@ class Transport(Protocol):
     datagram: bool
     counters: TransportCounters
 
-    async def open(self, on_receive: ReceiveCallback) -> None:
-        """Open the transport; ``on_receive`` is called (in the event loop) with every packet/chunk."""
+    async def open(self, on_receive: ReceiveCallback, on_batch: BatchCallback | None = None) -> None:
+        """Open the transport; ``on_receive`` is called (in the event loop) with every packet/chunk, or,
+        where the transport reads several at once (UDP) and ``on_batch`` is given, ``on_batch`` with them."""
         ...
 
     def send(self, data: bytes) -> bool:

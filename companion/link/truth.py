@@ -20,6 +20,8 @@ from companion.link.telemetry import GeodeticOrigin, GroundTruth, ground_truth_f
 from companion.link.transport import parse_connection
 from companion.link.udp import UdpTransport
 
+#: Only the newest truth sample of a batch is decoded (the camera renders from the newest anyway).
+_LATEST_ONLY = frozenset({dialect.MAVLINK_MSG_ID_HIL_STATE_QUATERNION})
 #: The rate SIH's display link streams HIL_STATE_QUATERNION at without a request, Hz.
 SIH_DEFAULT_TRUTH_RATE_HZ = 25.0
 
@@ -34,14 +36,24 @@ class TruthReceiver:
             config.origin.latitude_deg, config.origin.longitude_deg, config.origin.altitude_m
         )
         self.transport = UdpTransport(parse_connection(config.listen))
-        self.codec = MavlinkCodec(255, 0)
+        # SIH's display link also sends HIL_ACTUATOR_CONTROLS (and more): only these two are decoded.
+        self.codec = MavlinkCodec(
+            255,
+            0,
+            wanted=frozenset(
+                {dialect.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, dialect.MAVLINK_MSG_ID_COMMAND_ACK}
+            ),
+        )
         self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
         self.received = 0
         self._rate_result: px4.CommandResult | None = None
 
     def _on_bytes(self, data: bytes) -> None:
+        self._on_batch([data])
+
+    def _on_batch(self, datagrams: list[bytes]) -> None:
         now = self.clock()
-        for msg in self.codec.feed(data, datagram=True):
+        for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":
                 self.received += 1
@@ -56,7 +68,7 @@ class TruthReceiver:
 
     async def run(self) -> None:
         """Listen until cancelled; request ``rate_hz`` (re-sent each second until acknowledged)."""
-        await self.transport.open(self._on_bytes)
+        await self.transport.open(self._on_bytes, self._on_batch)
         want_rate = self.config.rate_hz > 0 and self.config.rate_hz != SIH_DEFAULT_TRUTH_RATE_HZ
         try:
             while True:

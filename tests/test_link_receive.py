@@ -1,0 +1,63 @@
+"""The receive path after a stall: it catches up at once on the newest telemetry, never on a backlog.
+
+Take-offs were lost when the daemon was short of CPU: the attitude its estimator fused lagged the vehicle
+by 80-860 ms (the flight logs' autopilot attitude against the truth), because the UDP socket was read one
+datagram per event-loop turn and every stale sample decoded in order, with control ticks in between.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+import pytest
+
+from companion.config import load_config
+from companion.link.codec import MavlinkCodec, dialect
+from companion.link.mavlink_link import MavlinkLink
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@pytest.mark.asyncio
+async def test_that_after_a_stall_the_first_turn_of_the_loop_delivers_the_newest_attitude() -> None:
+    port = _free_port()
+    config = load_config(overrides=[f"link.connection=udpin:127.0.0.1:{port}"]).link
+    link = MavlinkLink(config, time.monotonic)
+    task = asyncio.create_task(link.run())
+    try:
+        await asyncio.sleep(0.05)  # the socket is bound
+        px4 = MavlinkCodec(1, 1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+            # The daemon stalls (a host stall, a starved CPU) for 0.6 s while PX4 streams as usual:
+            # 100 Hz attitude, 50 Hz IMU, a heartbeat, all waiting in the socket when it wakes up.
+            for k in range(60):
+                frames = px4.pack(dialect.MAVLink_attitude_message(10 * k, 0.01 * k, 0.0, 0.0, 0.0, 0.0, 0.0))
+                if k % 2 == 0:
+                    imu = dialect.MAVLink_highres_imu_message(
+                        10_000 * k, 0.0, 0.0, -9.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1013.0, 0.0, 0.0, 20.0, 0, 0
+                    )
+                    frames += px4.pack(imu)
+                if k == 30:
+                    frames += px4.pack(dialect.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3))
+                sender.sendto(frames, ("127.0.0.1", port))
+            time.sleep(0.1)  # blocks the event loop: nothing is read meanwhile
+        decoded_before = link.codec.counters.frames_ok
+        await asyncio.sleep(0)  # one turn of the loop: what the next control tick would see
+        await asyncio.sleep(0)
+        sample = link.attitude.take()
+        assert sample is not None, "the backlog was not read in the first turns of the loop"
+        assert sample.euler_rad[0] == pytest.approx(0.59, abs=1e-6), "a stale attitude reached the mailbox"
+        # Of 60 attitude and 30 IMU samples only the newest of each was decoded.
+        assert link.codec.counters.frames_ok - decoded_before == 3
+        assert link.codec.counters.superseded == 59 + 29
+    finally:
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
