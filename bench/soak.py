@@ -26,7 +26,7 @@ import yaml
 
 from companion.config import to_builtins
 from companion.daemon.control_socket import request
-from companion.sim.realtime import VehicleProcess, free_udp_port, sim_config
+from companion.sim.realtime import CameraProcess, VehicleProcess, free_udp_port, sim_config
 from companion.sim.scenarios import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,7 +66,10 @@ def soak(minutes: float) -> dict[str, float]:
         config_path = run_dir / "companion.yaml"
         config_path.write_text(yaml.safe_dump(to_builtins(config)))
         socket_path = run_dir / "control.sock"
-        vehicle = VehicleProcess("paper-fig4", vehicle_port, companion_port, truth_port, seed=1)
+        camera_truth_port = free_udp_port()
+        camera = CameraProcess(config_path, [], run_dir / "camera.sock", camera_truth_port, truth_port)
+        camera.start(run_dir / "camera-sim.log")
+        vehicle = VehicleProcess("paper-fig4", vehicle_port, companion_port, camera_truth_port, seed=1)
         vehicle.start(run_dir / "vehicle-sim.log")
         with (run_dir / "daemon.log").open("wb") as log:
             daemon = subprocess.Popen(
@@ -85,6 +88,7 @@ def soak(minutes: float) -> dict[str, float]:
                 except subprocess.TimeoutExpired:
                     daemon.kill()
             vehicle.stop()
+            camera.stop()
 
 
 def _fly_repeatedly(

@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "companion.commands.plan",
     "companion.commands.mission",
     "companion.commands.vehicle_sim",
+    "companion.commands.camera_sim",
     "companion.commands.calibrate",
 )
 

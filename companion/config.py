@@ -529,15 +529,17 @@ class CameraFaultsConfig(Section, frozen=True):
     windows: tuple[CameraFaultWindow, ...] = ()
 
 
-CameraSource = Literal["synthetic", "v4l2", "gstreamer", "file", "folder", "picamera2"]
+CameraSource = Literal["ipc", "v4l2", "gstreamer", "file", "folder", "picamera2", "synthetic"]
 
 
 class CameraConfig(Section, frozen=True):
     """Where frames come from and the camera's intrinsics."""
 
-    source: CameraSource = "synthetic"
+    source: CameraSource = "ipc"
     #: v4l2: index or /dev/videoN; gstreamer: pipeline ending in appsink; file: video; folder: dir or glob.
     device: str = "0"
+    #: ipc: the Unix socket a camera process streams frames on (companion camera-sim, or your own).
+    socket: FilePath = "/run/companion/camera.sock"
     width_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 640
     height_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 480
     fps: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0
@@ -549,6 +551,14 @@ class CameraConfig(Section, frozen=True):
     intrinsics: IntrinsicsConfig = IntrinsicsConfig()
     synthetic: SyntheticCameraConfig = SyntheticCameraConfig()
     faults: CameraFaultsConfig = CameraFaultsConfig()
+
+    def __post_init__(self) -> None:
+        if self.source == "synthetic":
+            raise ValueError(
+                "source: synthetic: the simulator's camera runs as a process of its own — start "
+                "`companion camera-sim --socket PATH` and set camera.source: ipc, camera.socket: PATH "
+                "(companion sim and companion sitl do both)"
+            )
 
 
 ArucoDictionary = Literal[

@@ -14,8 +14,9 @@ vehicle:                      # the model of eq. 1-2 that the controller and the
     delay_s: 0.0                          # pure delay before the loop reacts, s (PX4 SIH: ~0.05)
 
 camera:                       # where frames come from (companion.vision.camera)
-  source: synthetic           # synthetic (the simulator renders the markers) | v4l2 | gstreamer | file | folder | picamera2
+  source: ipc                 # ipc (frames streamed by a camera process on `socket`: companion camera-sim, or your own) | v4l2 | gstreamer | file | folder | picamera2
   device: "0"                 # v4l2: index or /dev/videoN; gstreamer: pipeline ending in appsink; file: video path; folder: directory or glob of images
+  socket: /run/companion/camera.sock   # ipc: the camera process's Unix socket (protocol: companion/vision/ipc.py)
   width_px: 640               # requested (and calibrated) image width, px; a V4L2 device that delivers another size is refused
   height_px: 480              # image height, px
   fps: 30.0                   # requested frame rate, Hz (the synthetic camera renders at this rate)
@@ -28,7 +29,7 @@ camera:                       # where frames come from (companion.vision.camera)
     cx_px: 319.5              # principal point, px (pixel centres at integers: 319.5 is the centre of 640)
     cy_px: 239.5
     distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]])
-  synthetic:                  # the simulator's camera (companion.sim.camera); levels are fractions of full scale
+  synthetic:                  # the simulator's camera (companion camera-sim renders with these); levels are fractions of full scale
     noise_sigma: 1.0          # Gaussian pixel noise, grey levels (0-255)
     blur_sigma_px: 0.0        # Gaussian blur, px (lens + motion); 0 = none
     background: 0.45          # background reflectance

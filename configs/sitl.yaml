@@ -2,6 +2,9 @@
 # "Running against PX4 SITL". Start PX4 with `make px4_sitl sihsim_quadx`; it listens on 127.0.0.1:14580 and
 # sends its onboard (API) link to 14540, and SIH's ground truth (HIL_STATE_QUATERNION) to 19410.
 # The same file flies `companion vehicle-sim --scenario sih-quad`, which stands in for it on the same ports.
+# The camera is a process of its own:
+#   companion camera-sim --config configs/sitl.yaml --truth udpin:127.0.0.1:19410 --truth-rate 100 \
+#       --forward-truth udpout:127.0.0.1:19411
 
 vehicle:                      # SIH quad as measured on v1.16 (DESIGN.md section 3)
   mass_kg: 1.0                # SIH_MASS
@@ -24,13 +27,14 @@ link:
   vision:
     enabled: false            # true + EKF2_EV_CTRL = 15 to feed the camera fix to EKF2
   truth:
-    enabled: true             # the synthetic camera renders the marker from SIH's truth
-    listen: udpin:127.0.0.1:19410
-    rate_hz: 100.0            # SIH sends 25 Hz until asked (SET_MESSAGE_INTERVAL from this socket)
+    enabled: true             # SIH's truth for the flight log's figures, relayed by companion camera-sim (which owns 19410)
+    listen: udpin:127.0.0.1:19411
+    rate_hz: 25.0             # a relay: the camera process asks SIH for 100 Hz on 19410
     origin: {latitude_deg: 47.397742, longitude_deg: 8.545594, altitude_m: 489.4}   # SIH_LOC_* defaults
 
 camera:
-  source: synthetic           # rendered from SIH's truth and found by the real detector
+  source: ipc                 # frames from companion camera-sim (rendered from SIH's truth); the real detector finds the marker
+  socket: /tmp/companion-sitl/camera.sock
   fps: 20.0
 
 control:

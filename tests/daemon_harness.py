@@ -1,5 +1,6 @@
-"""A daemon (``companion run``) and a simulated vehicle (``companion vehicle-sim``) as real subprocesses on
-loopback UDP with free ports, a notify socket standing in for systemd, and the operator CLI."""
+"""A daemon (``companion run``), a simulated vehicle (``companion vehicle-sim``) and its camera
+(``companion camera-sim``) as real subprocesses on loopback UDP with free ports, a notify socket standing in
+for systemd, and the operator CLI."""
 
 from __future__ import annotations
 
@@ -89,8 +90,11 @@ class SimRig:
         self.vehicle_port = free_udp_port()
         self.companion_port = free_udp_port()
         self.truth_port = free_udp_port()
+        #: Where the vehicle sends its truth: the camera process, which relays it to ``truth_port``.
+        self.camera_truth_port = free_udp_port()
         #: The vehicle's own truth socket, fixed: a restarted vehicle sends from where it did (as SIH does).
         self.truth_local_port = free_udp_port()
+        self.camera_socket = tmp / "run" / "camera.sock"
         self.socket = tmp / "run" / "control.sock"
         self.state_dir = tmp / "state"
         self.log_dir = tmp / "logs"
@@ -100,8 +104,9 @@ class SimRig:
         config["vehicle"] = vehicle
         config.setdefault("link", {})["connection"] = f"udpin:127.0.0.1:{self.companion_port}"
         config["link"].setdefault("truth", {}).update(
-            enabled=True, listen=f"udpin:127.0.0.1:{self.truth_port}"
+            enabled=True, listen=f"udpin:127.0.0.1:{self.truth_port}", rate_hz=25.0
         )
+        config.setdefault("camera", {}).update(source="ipc", socket=str(self.camera_socket))
         config["daemon"] = {
             "control_socket": str(self.socket),
             "state_dir": str(self.state_dir),
@@ -114,6 +119,7 @@ class SimRig:
         self.config_path.write_text(yaml.safe_dump(config))
         self.notify = Notify(tmp / "notify.sock")
         self.vehicle: subprocess.Popen[bytes] | None = None
+        self.camera: subprocess.Popen[bytes] | None = None
         self.daemon: subprocess.Popen[bytes] | None = None
         self.daemon_log = tmp / "daemon.log"
 
@@ -130,11 +136,23 @@ class SimRig:
             "--companion-port",
             str(self.companion_port),
             "--sim-set",
-            f"truth_remote_port={self.truth_port}",
+            f"truth_remote_port={self.camera_truth_port}",
             "--sim-set",
             f"truth_port={self.truth_local_port}",
         ]
         self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def start_camera(self) -> None:
+        self.camera_socket.parent.mkdir(parents=True, exist_ok=True)
+        args = [
+            sys.executable, "-m", "companion.cli", "camera-sim",
+            "--config", str(self.config_path),
+            "--socket", str(self.camera_socket),
+            "--truth", f"udpin:127.0.0.1:{self.camera_truth_port}",
+            "--truth-rate", "100",
+            "--forward-truth", f"udpout:127.0.0.1:{self.truth_port}",
+        ]  # fmt: skip
+        self.camera = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def start_daemon(self, watchdog_usec: int = 2_000_000) -> None:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(watchdog_usec))
@@ -148,6 +166,7 @@ class SimRig:
             )
 
     def start(self) -> SimRig:
+        self.start_camera()
         self.start_vehicle()
         self.start_daemon()
         return self
@@ -246,7 +265,11 @@ class SimRig:
         assert go.returncode == 0, go.stderr
 
     def stop(self) -> None:
-        for proc, sig in ((self.daemon, signal.SIGTERM), (self.vehicle, signal.SIGINT)):
+        for proc, sig in (
+            (self.daemon, signal.SIGTERM),
+            (self.vehicle, signal.SIGINT),
+            (self.camera, signal.SIGINT),
+        ):
             if proc is not None and proc.poll() is None:
                 proc.send_signal(sig)
                 try:

@@ -186,12 +186,18 @@ def test_that_the_synthetic_source_renders_the_latest_truth_at_its_frame_rate() 
         (["camera.source=v4l2", "camera.device=/dev/video99"], "cannot open V4L2 device"),
         (["camera.source=file", "camera.device=/nonexistent.avi"], "no such video file"),
         (["camera.source=folder", "camera.device=/nonexistent/*.png"], "no images"),
-        (["camera.source=synthetic"], "needs the vehicle's true pose"),
     ],
 )
 def test_that_sources_that_cannot_open_raise_a_vision_error(overrides: list[str], message: str) -> None:
     with pytest.raises(VisionError, match=message):
         open_source(load_config(overrides=overrides), FakeClock())
+
+
+def test_that_an_ipc_camera_without_its_process_raises_a_vision_error_when_first_read(tmp_path: Path) -> None:
+    source = open_source(load_config(overrides=[f"camera.socket={tmp_path / 'none.sock'}"]), FakeClock())
+    source._timeout_s = 0.1  # type: ignore[attr-defined]
+    with pytest.raises(VisionError, match="no camera process"):
+        source.read()
 
 
 def test_that_picamera2_is_an_optional_import() -> None:

@@ -461,18 +461,9 @@ class Daemon:
     # --- vision --------------------------------------------------------------------------------------------
 
     async def _vision_task(self, pool: ThreadPoolExecutor) -> None:
-        from companion.sim.camera import TruePose
         from companion.vision.camera import ThreadedCapture, open_source
         from companion.vision.faults import FaultyFrameSource
         from companion.vision.pipeline import VisionPipeline
-
-        def true_pose() -> TruePose | None:
-            truth = self.truth.truth.peek() if self.truth is not None else None
-            if truth is None:
-                return None
-            now = self.clock.now()
-            dt = min(max(now - truth.t_s, 0.0), 0.1)
-            return TruePose(now, truth.position_m + truth.velocity_m_s * dt, truth.attitude_wxyz)
 
         loop = asyncio.get_running_loop()
 
@@ -481,7 +472,7 @@ class Daemon:
 
         try:
             pipeline = VisionPipeline.from_config(self.config)
-            source = open_source(self.config, self.clock.now, truth=true_pose)
+            source = open_source(self.config, self.clock.now)
             if self.config.camera.faults.windows:
                 synthetic = self.config.camera.synthetic
                 source = self.camera_faults = FaultyFrameSource(

@@ -47,12 +47,17 @@ class TruthReceiver:
         self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
         self.received = 0
         self._rate_result: px4.CommandResult | None = None
+        #: Called with every raw datagram received (the camera process relays them to the daemon).
+        self.on_datagram: Callable[[bytes], None] | None = None
 
     def _on_bytes(self, data: bytes) -> None:
         self._on_batch([data])
 
     def _on_batch(self, datagrams: list[bytes]) -> None:
         now = self.clock()
+        if self.on_datagram is not None:
+            for data in datagrams:
+                self.on_datagram(data)
         for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":

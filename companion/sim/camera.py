@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from companion.config import Config, SyntheticCameraConfig
 from companion.vision.calibration import CameraCalibration, calibration_from_config, undistort_points
-from companion.vision.camera import Clock, Frame
+from companion.vision.frame import Clock, Frame
 from companion.vision.geometry import CameraGeometry, MarkerSpec, Pose
 from companion.vision.markers import aruco_dictionary, geometry_from_config
 

@@ -1,9 +1,10 @@
 """``companion sim``: the real daemon against the embedded simulated vehicle, in real time, on loopback.
 
 1. starts ``companion vehicle-sim`` as a subprocess (a PX4-like MAVLink peer on free loopback UDP ports,
-   sending HIL_STATE_QUATERNION truth like PX4's SIH);
-2. runs the daemon in this process with the synthetic camera (rendered from that truth, found by the real
-   detector), the EKF, the executive in ``auto`` engage mode, and a control socket in a temporary directory;
+   sending HIL_STATE_QUATERNION truth like PX4's SIH) and ``companion camera-sim`` (renders the markers from
+   that truth and streams the frames on a Unix socket, relaying the truth to the daemon for its log);
+2. runs the daemon in this process with ``camera.source: ipc`` (the frames the real detector has to find),
+   the EKF, the executive in ``auto`` engage mode, and a control socket in a temporary directory;
 3. acts as the operator through that socket exactly as ``companion mission upload`` / ``start`` / ``status``
    do: uploads the mission, starts it, follows it to the landing with a progress line on a TTY;
 4. stops the daemon and the vehicle, writes the report (figures + metrics.json) of the flight log and
@@ -37,6 +38,7 @@ from companion.report import make_report
 from companion.sim.scenarios import RouteSpec, Scenario, load_scenario, resolve_mission
 
 ROOT = Path(__file__).resolve().parents[2]
+SIM_YAML = ROOT / "configs" / "sim.yaml"
 
 
 def free_udp_port() -> int:
@@ -70,14 +72,16 @@ def sim_config(
 ) -> Config:
     """Return the daemon's config for a simulated flight: the scenario's vehicle as the model, loopback link,
     synthetic camera fed by the vehicle's truth, auto engage, socket and state in ``run_dir``."""
-    path: Path | None = config_path or ROOT / "configs" / "sim.yaml"
+    path: Path | None = config_path or SIM_YAML
     if path is not None and not path.exists():
         path = None  # an installed package without the checkout's configs: built-in defaults
     runtime = [
         f"link.connection=udpin:127.0.0.1:{companion_port}",
         "link.truth.enabled=true",
         f"link.truth.listen=udpin:127.0.0.1:{truth_port}",
-        "camera.source=synthetic",
+        "link.truth.rate_hz=25",  # the camera process asks the vehicle for its rate; this is a relay
+        "camera.source=ipc",
+        f"camera.socket={run_dir / 'camera.sock'}",
         "executive.engage=auto",
         f"daemon.control_socket={run_dir / 'control.sock'}",
         f"daemon.state_dir={run_dir / 'state'}",
@@ -114,6 +118,56 @@ class VehicleProcess:
 
     def stop(self) -> None:
         """Stop the vehicle (SIGINT, then SIGKILL after 5 s)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        with contextlib.suppress(Exception):
+            self._err.close()
+
+
+class CameraProcess:
+    """The ``companion camera-sim`` subprocess: truth on ``truth_port``, frames on ``socket_path``, the truth
+    relayed to ``forward_port`` (the daemon's truth receiver)."""
+
+    def __init__(
+        self,
+        config_path: Path | None,
+        overrides: Sequence[str],
+        socket_path: Path,
+        truth_port: int,
+        forward_port: int,
+        truth_rate_hz: float = 100.0,
+    ) -> None:
+        self.args = [sys.executable, "-m", "companion.cli", "camera-sim"]
+        if config_path is not None:
+            self.args += ["--config", str(config_path)]
+        for o in overrides:
+            self.args += ["--set", o]
+        self.args += [
+            "--socket", str(socket_path),
+            "--truth", f"udpin:127.0.0.1:{truth_port}",
+            "--truth-rate", str(truth_rate_hz),
+            "--forward-truth", f"udpout:127.0.0.1:{forward_port}",
+        ]  # fmt: skip
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, stderr_path: Path) -> None:
+        """Start the camera; its output goes to ``stderr_path``."""
+        self._err = stderr_path.open("wb")
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        self.proc = subprocess.Popen(self.args, stdout=self._err, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+
+    def alive(self) -> bool:
+        """Return whether the camera process still runs."""
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        """Stop the camera (SIGINT, then SIGKILL after 5 s)."""
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
@@ -210,6 +264,7 @@ def run_realtime_sim(
     mission_text = mission_path.read_text(encoding="utf-8")
 
     vehicle_port, companion_port, truth_port = free_udp_port(), free_udp_port(), free_udp_port()
+    camera_truth_port = free_udp_port()
     wall0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="companion-sim-") as tmp:
         run_dir = Path(tmp)
@@ -217,7 +272,15 @@ def run_realtime_sim(
             scenario, config_path, overrides,
             companion_port=companion_port, truth_port=truth_port, run_dir=run_dir, log_dir=log_dir.resolve(),
         )  # fmt: skip
-        vehicle = VehicleProcess(scenario_name, vehicle_port, companion_port, truth_port, seed)
+        camera = CameraProcess(
+            config_path or (SIM_YAML if SIM_YAML.exists() else None),
+            [*scenario.set, *overrides],
+            run_dir / "camera.sock",
+            camera_truth_port,
+            truth_port,
+        )
+        camera.start(run_dir / "camera-sim.log")
+        vehicle = VehicleProcess(scenario_name, vehicle_port, companion_port, camera_truth_port, seed)
         vehicle.start(run_dir / "vehicle-sim.log")
         daemon = Daemon(config, scenario=scenario.name)
 
@@ -255,6 +318,7 @@ def run_realtime_sim(
             completed, outcome, flight_dir = asyncio.run(main())
         finally:
             vehicle.stop()
+            camera.stop()
         log_text = (run_dir / "vehicle-sim.log").read_text(errors="replace")[-2000:]
     metrics: dict[str, Any] = {}
     path = Path(flight_dir) if flight_dir else None

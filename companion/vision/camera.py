@@ -3,8 +3,9 @@
 Sources: a V4L2 device (index or ``/dev/videoN``, with resolution, fps and exposure where the driver
 allows), a GStreamer pipeline string (ending in ``appsink``; needs an OpenCV built with GStreamer), a video
 file, a folder (or glob) of images, a Pi CSI camera through picamera2 (an optional import: Debian's
-``python3-picamera2``, never a dependency), and the simulator's synthetic camera
-(:mod:`companion.sim.camera`).
+``python3-picamera2``, never a dependency), and frames streamed by another process on a Unix socket
+(:mod:`companion.vision.ipc`: ``companion camera-sim``, the simulator's synthetic camera, or an integrator's
+own capture program).
 
 Every frame carries ``t_s``, the capture time on the injected clock (the daemon's one clock): the moment the
 driver handed the frame over, minus ``camera.latency_s``, and ``seq``, its number in the stream.
@@ -20,46 +21,21 @@ import asyncio
 import contextlib
 import importlib
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
 from companion.config import CameraConfig, Config
 from companion.errors import VisionError
+from companion.vision.frame import Clock, Frame, FrameSource
+from companion.vision.ipc import IpcFrameSource
 
-if TYPE_CHECKING:
-    from companion.sim.camera import TruePose
-
-#: The injected clock: monotonic seconds.
-Clock = Callable[[], float]
+__all__ = ["Clock", "Frame", "FrameSource", "ThreadedCapture", "open_source"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One camera image: grayscale (H, W) or BGR (H, W, 3) uint8, its capture time (s) and number."""
-
-    t_s: float
-    seq: int
-    image: npt.NDArray[np.uint8]
-
-
-class FrameSource(Protocol):
-    """Where frames come from. ``read`` blocks until the next frame; None means the stream has ended."""
-
-    def read(self) -> Frame | None:
-        """Return the next frame, or None at the end of the stream."""
-        ...
-
-    def close(self) -> None:
-        """Release the device or file."""
-        ...
 
 
 # --- OpenCV VideoCapture: V4L2, GStreamer, video files --------------------------------------------
@@ -254,10 +230,8 @@ class PiCameraSource:
         self._cam.close()
 
 
-def open_source(
-    config: Config, clock: Clock, truth: Callable[[], TruePose | None] | None = None
-) -> FrameSource:
-    """Return the configured frame source; ``truth`` feeds the synthetic camera (required for it)."""
+def open_source(config: Config, clock: Clock) -> FrameSource:
+    """Return the configured frame source (``ipc``: connects when first read)."""
     camera = config.camera
     if camera.source == "v4l2":
         return open_v4l2(camera, clock)
@@ -269,11 +243,7 @@ def open_source(
         return ImageFolderSource(camera.device, clock)
     if camera.source == "picamera2":
         return PiCameraSource(camera, clock)
-    from companion.sim.camera import SyntheticCamera, SyntheticSource
-
-    if truth is None:
-        raise VisionError("camera.source: synthetic needs the vehicle's true pose (truth callable)")
-    return SyntheticSource(SyntheticCamera.from_config(config), truth, clock, camera.fps)
+    return IpcFrameSource(camera.socket, clock)
 
 
 # --- capture thread and latest-wins mailbox ---------------------------------------------------------

@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from companion.config import CameraFaultsConfig, CameraFaultWindow
 from companion.errors import VisionError
-from companion.vision.camera import Clock, Frame, FrameSource
+from companion.vision.frame import Clock, Frame, FrameSource
 from companion.vision.markers import aruco_dictionary
 
 UInt8Array = npt.NDArray[np.uint8]
@@ -83,7 +83,7 @@ class FaultyFrameSource:
             if w.kind == "half_out_of_view" and self._locate is None:
                 raise VisionError(
                     f"camera.faults.windows[{i}]: half_out_of_view needs a source that knows where the "
-                    "marker is (camera.source: synthetic)"
+                    "marker is (camera.source: ipc from companion camera-sim, which says where it drew it)"
                 )
         self.counters = CameraFaultCounters()
         self._active: frozenset[int] = frozenset()

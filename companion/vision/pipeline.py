@@ -20,7 +20,7 @@ import numpy.typing as npt
 from companion.config import Config, PoseConfig
 from companion.messages import PositionFix
 from companion.vision.calibration import CameraCalibration, calibration_from_config
-from companion.vision.camera import Frame
+from companion.vision.frame import Frame
 from companion.vision.geometry import CameraGeometry, Pose
 from companion.vision.markers import (
     MarkerDetector,
