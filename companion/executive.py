@@ -12,7 +12,8 @@ Flight states::
                                                             FAILSAFE (action "stop_streaming": PX4's own
                                                             offboard-loss failsafe takes over)
 
-Safety rules carried here (each has a test): setpoints stream for ``prestream_s`` (>= 1 s, PX4 refuses
+Safety rules carried here (each has a test): a starved CPU (the daemon's loop skipping ticks) lands on
+purpose, named as such; setpoints stream for ``prestream_s`` (>= 1 s, PX4 refuses
 OFFBOARD otherwise) before OFFBOARD is requested; the reference starts at the current estimate when OFFBOARD
 engages (bumpless); once the vehicle leaves OFFBOARD (pilot or PX4 failsafe) the executive stops streaming
 and never asks for OFFBOARD again by itself; a stale camera fix, an unhealthy estimator, a geofence breach,
@@ -122,6 +123,9 @@ class Observation:
     yaw_rad: float = 0.0
     #: Why the estimator is not ok (for the transition's reason), e.g. "position sigma 0.21 m > 0.15".
     estimator_problem: str = ""
+    #: Why the daemon's own loop cannot keep its rate ("" when it can): a starved CPU lands on purpose,
+    #: named as what it is, before it turns into stale telemetry and a lost estimate.
+    cpu_problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -379,6 +383,8 @@ def step(
                 f"vehicle left OFFBOARD (now {obs.vehicle_mode}): handing over",
                 reference=None,
             )
+        elif obs.cpu_problem:
+            failsafe(obs.cpu_problem)
         elif obs.fix_age_s > params.max_fix_age_s:
             failsafe(f"no camera fix for {obs.fix_age_s:.1f} s")
         elif not obs.estimator_ok:

@@ -120,6 +120,8 @@ class TickInput:
     #: The newest IMU sample, if one arrived.
     imu: ImuSample | None = None
     commands: tuple[Command, ...] = ()
+    #: The shell's verdict on its own loop ("" when it keeps its rate): see Observation.cpu_problem.
+    cpu_problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -184,6 +186,7 @@ class FlightCore:
             fix_age_s=health.last_fix_age_s if health is not None else math.inf,
             position_m=None if state is None else state.position_m,
             yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
+            cpu_problem=inp.cpu_problem,
         )
         self.executive, decision = step(self.executive, obs, inp.commands, self.params.executive)
         if decision.reset_controller:

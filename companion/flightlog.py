@@ -72,6 +72,7 @@ COLUMNS: tuple[str, ...] = (
     "pipeline_ms",
     "setpoint",
     "att_age_ms",
+    "cpu_pct",
 )
 _STRING_COLUMNS = {"state", "phase", "setpoint"}
 

@@ -8,6 +8,7 @@ import socket
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.channels import DropOldestQueue, LatestMailbox
@@ -174,7 +175,7 @@ def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_
     base = ExtendedKalmanFilter(
         ekf_settings(config), 0.0, np.zeros(n), ekf_initial_covariance(config), [4.0, 0.0, 0.0, 0.0]
     ).health()
-    fit = replace(base, position_sigma_m=0.05, last_fix_age_s=0.05)
+    fit = replace(base, position_sigma_m=0.05, last_fix_age_s=0.05, last_attitude_age_s=0.02)
     loose = replace(fit, position_sigma_m=0.2)
     problem = core._estimator_problem
     assert problem(replace(fit, t_s=1.0)) == ""
@@ -186,3 +187,53 @@ def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_
     assert problem(replace(fit, t_s=2.0, last_fix_age_s=3.0)) == "no fix for 3.0 s"
     assert problem(replace(fit, t_s=2.0, finite=False)) == "not finite"
     assert problem(None) == "no estimate yet"
+    # A stale input is named as one, not as a filter that failed.
+    assert problem(replace(fit, t_s=2.0, last_attitude_age_s=0.8)) == "autopilot attitude stale (0.80 s old)"
+
+
+def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> None:
+    from companion.daemon.clock import Tick
+
+    def run(ticks: list[tuple[float, int]]) -> str:
+        stats = LoopStats()
+        for k, (late_s, skipped) in enumerate(ticks):
+            stats.record(Tick(k, k * 0.01, k * 0.01 + late_s, late_s, skipped))
+        return stats.starvation()
+
+    assert run([(0.0005, 0)] * 200) == ""
+    assert run([(0.0005, 0)] * 150 + [(0.1, 10)] + [(0.0005, 0)] * 49) == ""  # one 0.1 s host stall
+    assert run([(0.012, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 12.0 ms")
+    assert run([(0.001, 1)] * 200).startswith("CPU starvation: 200 of 400 ticks skipped")
+    assert run([(0.012, 0)] * 100) == ""  # not judged before ~2 s of ticks
+
+
+def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:
+    from companion.executive import (
+        ENGAGED,
+        ExecutiveState,
+        FlightState,
+        Observation,
+        Plan,
+        step,
+    )
+    from companion.planning.reference import HoverReference
+
+    plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 10.0))
+    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
+    assert state.flight in ENGAGED
+    obs = Observation(
+        t_s=1.0,
+        link_ok=True,
+        vehicle_mode="OFFBOARD",
+        armed=True,
+        landed=False,
+        estimator_ok=True,
+        fix_age_s=0.05,
+        position_m=np.array([0.0, 0.0, 1.0]),
+        cpu_problem="CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms",
+    )
+    state, decision = step(state, obs)
+    assert state.flight is FlightState.LANDING
+    assert decision.events[-1].endswith(
+        "failsafe (CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms): land"
+    )

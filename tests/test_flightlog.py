@@ -101,8 +101,11 @@ for k in range(100000):
     time.sleep(0.001)
 """
     proc = subprocess.Popen([sys.executable, "-c", code])
-    time.sleep(2.0)
-    proc.kill()  # SIGKILL: no close(), no flush at exit
+    csv_path = tmp_path / "k" / "flight.csv"
+    deadline = time.monotonic() + 60.0  # the child's imports take seconds on a loaded machine
+    while time.monotonic() < deadline and (not csv_path.exists() or csv_path.read_text().count("\n") < 300):
+        time.sleep(0.1)
+    proc.kill()  # SIGKILL mid-write: no close(), no flush at exit
     proc.wait()
     cols = read_table(tmp_path / "k" / "flight.csv")
     assert len(cols["t_s"]) > 100

@@ -67,6 +67,14 @@ def format_status(s: dict[str, Any]) -> str:
             f"loop         lateness p50 {p50:.2f} ms, p99 {p99:.2f} ms, "
             f"{int(loop.get('late_ticks', 0))} ticks > 2 ms, {int(loop.get('skipped_ticks', 0))} skipped"
         )
+    cpu = s.get("cpu")
+    if cpu:
+        threads = ", ".join(f"{k} {v:.1f} s" for k, v in cpu.get("threads_cpu_s", {}).items())
+        sections = ", ".join(f"{k} {v:.1f} s" for k, v in cpu.get("loop_sections_cpu_s", {}).items())
+        lines.append(
+            f"cpu          {cpu.get('percent_of_core')} % of a core now, "
+            f"{cpu.get('percent_of_core_since_start')} % since start; threads: {threads}; loop: {sections}"
+        )
     for name, q in s.get("queues", {}).items():
         lines.append(f"queue        {name}: {q}")
     if s.get("flights_completed") is not None:

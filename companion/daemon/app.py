@@ -36,6 +36,7 @@ from companion.config import Config, control_law, flight_params, to_builtins
 from companion.control.command import AttitudeThrustCommand
 from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock
 from companion.daemon.control_socket import ControlServer
+from companion.daemon.cpu import CpuMeter
 from companion.daemon.notify import Notifier
 from companion.daemon.preflight import check_paths
 from companion.daemon.store import StateStore
@@ -128,6 +129,8 @@ class Daemon:
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
         self.pending: list[Command] = []
         self.loop_stats = LoopStats()
+        self.cpu = CpuMeter()
+        self._cpu_percent = math.nan
         self.flight_log: FlightLogWriter | None = None
         self.latest = _Latest()
         self.previous_flight = self.store.load_flight()
@@ -234,7 +237,9 @@ class Daemon:
                 self.pending.append(Shutdown())
                 shutdown_sent = True
                 shutdown_deadline = now + self.config.daemon.shutdown_timeout_s
+            cpu0 = time.thread_time()
             decision = self._tick(now, tick.due_s, tick.lateness_s)
+            self.cpu.add("tick", time.thread_time() - cpu0)
             if not ready_sent:
                 self.notifier.ready(f"state {decision.state.value}")
                 ready_sent = True
@@ -245,6 +250,7 @@ class Daemon:
             if now >= next_status:
                 self.notifier.status(self._status_line())
                 next_status = now + 1.0
+                self._cpu_percent = self.cpu.sample()
             self.loop_stats.record_work(time.perf_counter() - work0)
             if shutdown_sent and (decision.may_exit or now >= shutdown_deadline):
                 if not decision.may_exit:
@@ -276,6 +282,7 @@ class Daemon:
                 fixes=tuple(self.fixes.drain()),
                 imu=self.link.imu.take(),
                 commands=commands,
+                cpu_problem=self.loop_stats.starvation(),
             )
         )
         decision = out.decision
@@ -438,6 +445,7 @@ class Daemon:
             pipeline,
             out.kind.value,
             (now - att.t_s) * 1000.0 if att is not None else math.nan,
+            self._cpu_percent,
         )
         assert len(row) == len(COLUMNS)
         log.row(row)
@@ -614,12 +622,24 @@ class Daemon:
             "control_socket": asdict(self._server.stats),
             "mission": None if plan is None else self._mission_summary(plan.name, plan.route),
             "loop": self.loop_stats.summary(),
+            "cpu": self._cpu_summary(),
             "queues": queues,
             "flights_completed": self.executive.flights_completed,
             "last_outcome": self.executive.last_outcome,
             "flight_log": None if self.flight_log is None else str(self.flight_log.directory),
             "previous_run": self.previous_flight,
         }
+
+    def _cpu_summary(self) -> dict[str, Any]:
+        out = self.cpu.summary()
+        sections = dict(out["loop_sections_cpu_s"])  # type: ignore[call-overload]
+        receive = getattr(self.link, "receive_cpu_s", None)
+        if receive is not None:
+            sections["mavlink_receive"] = round(float(receive), 3)
+        if self.truth is not None:
+            sections["truth_receive"] = round(self.truth.receive_cpu_s, 3)
+        out["loop_sections_cpu_s"] = sections
+        return out
 
     def _status_line(self) -> str:
         st = self.link.vehicle_status()

@@ -79,6 +79,8 @@ class LoopStats:
     def __init__(self, window: int = 6000, late_threshold_s: float = 0.002) -> None:
         self._lateness: deque[float] = deque(maxlen=window)
         self._work: deque[float] = deque(maxlen=window)
+        #: (ticks run, ticks skipped) of the most recent ticks, for the starvation verdict.
+        self._recent: deque[int] = deque(maxlen=200)
         self.late_threshold_s = late_threshold_s
         self.ticks = 0
         self.late = 0
@@ -88,9 +90,27 @@ class LoopStats:
         """Count one tick."""
         self.ticks += 1
         self.skipped += tick.skipped
+        self._recent.append(tick.skipped)
         self._lateness.append(tick.lateness_s)
         if tick.lateness_s > self.late_threshold_s:
             self.late += 1
+
+    def starvation(self, max_skipped_fraction: float = 0.25, max_late_p90_s: float = 0.008) -> str:
+        """Return why the loop is starved of CPU over its most recent ~2 s ("" when it is not): too many
+        ticks skipped, or most ticks running late (a host stall of 0.1 s alone does neither)."""
+        recent = self._recent
+        if len(recent) < recent.maxlen:  # type: ignore[operator]
+            return ""
+        skipped = sum(recent)
+        fraction = skipped / (skipped + len(recent))
+        late = sorted(list(self._lateness)[-len(recent) :])
+        p90 = late[int(0.9 * (len(late) - 1))]
+        if fraction > max_skipped_fraction or p90 > max_late_p90_s:
+            return (
+                f"CPU starvation: {skipped} of {skipped + len(recent)} ticks skipped, "
+                f"lateness p90 {p90 * 1000:.1f} ms"
+            )
+        return ""
 
     def record_work(self, seconds: float) -> None:
         """Count the time one tick's work took."""

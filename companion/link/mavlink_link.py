@@ -133,6 +133,8 @@ class MavlinkLink:
         self.telemetry_rejected = 0
         #: SET_MESSAGE_INTERVAL requests still to send on this connection, and PX4's answers by message id.
         self._stream_requests: list[tuple[int, float]] = []
+        #: Thread CPU time spent in the receive path (bytes -> mailboxes), s.
+        self.receive_cpu_s = 0.0
         self.stream_results: dict[int, CommandResult] = {}
 
     # --- lifecycle -------------------------------------------------------------------------------------
@@ -181,14 +183,18 @@ class MavlinkLink:
     # --- receive -----------------------------------------------------------------------------------------
 
     def _on_bytes(self, data: bytes) -> None:
+        cpu0 = time.thread_time()
         now = self.clock()
         for msg in self.codec.feed(data, datagram=self._transport.datagram):
             self._on_message(msg, now)
+        self.receive_cpu_s += time.thread_time() - cpu0
 
     def _on_batch(self, datagrams: list[bytes]) -> None:
+        cpu0 = time.thread_time()
         now = self.clock()
         for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             self._on_message(msg, now)
+        self.receive_cpu_s += time.thread_time() - cpu0
 
     def _on_message(self, msg: MavlinkMessage, now: float) -> None:
         name = msg.get_type()

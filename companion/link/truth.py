@@ -47,6 +47,8 @@ class TruthReceiver:
         self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
         self.received = 0
         self._rate_result: px4.CommandResult | None = None
+        #: Thread CPU time spent receiving, s.
+        self.receive_cpu_s = 0.0
         #: Called with every raw datagram received (the camera process relays them to the daemon).
         self.on_datagram: Callable[[bytes], None] | None = None
 
@@ -54,6 +56,11 @@ class TruthReceiver:
         self._on_batch([data])
 
     def _on_batch(self, datagrams: list[bytes]) -> None:
+        cpu0 = time.thread_time()
+        self._receive(datagrams)
+        self.receive_cpu_s += time.thread_time() - cpu0
+
+    def _receive(self, datagrams: list[bytes]) -> None:
         now = self.clock()
         if self.on_datagram is not None:
             for data in datagrams:
