@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "soak"]
-#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30).
-OPT_IN = {"soak"}
+GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "soak", "budget"]
+#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30;
+#: budget flies route A four times under CPU quotas).
+OPT_IN = {"soak", "budget"}
 
 
 def machine() -> dict[str, Any]:

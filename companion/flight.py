@@ -53,6 +53,8 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A camera fix younger than this means fixes are arriving (the estimate's sigma is then judged), s.
 FRESH_FIX_S = 0.5
+#: Zero-velocity updates while landed come at the camera's rate, not the loop's (an update costs a predict).
+ZERO_VELOCITY_PERIOD_S = 0.05
 
 
 class SetpointKind(enum.Enum):
@@ -163,6 +165,7 @@ class FlightCore:
         self._airborne = False
         #: The estimate's height where the vehicle last stood on the ground, m.
         self._ground_z_m: float | None = None
+        self._last_zero_velocity_s = -math.inf
 
     # --- the tick ------------------------------------------------------------------------------------
 
@@ -238,9 +241,10 @@ class FlightCore:
         if ekf.position_resets != self.position_resets_seen:
             self.position_resets_seen = ekf.position_resets
             notes.append("estimator re-locked onto the camera: fixes agreed on a line the prediction missed")
-        if self._zero_velocity(inp.autopilot):
+        if self._zero_velocity(inp.autopilot) and t - self._last_zero_velocity_s >= ZERO_VELOCITY_PERIOD_S:
             sigma = self.params.zero_velocity_sigma_m_s
             ekf.update_velocity(t, np.zeros(3), np.eye(3) * sigma**2)
+            self._last_zero_velocity_s = t
         ekf.predict(t)
         return ekf.state()
 
@@ -252,12 +256,11 @@ class FlightCore:
 
     def _needs_restart(self, ekf: ExtendedKalmanFilter) -> bool:
         """Return whether the filter must restart: not finite, or fixes refused in a row off the route."""
-        health = ekf.health()
-        if not health.finite:
+        if not ekf.finite():
             return True
         if self.executive.flight in (FlightState.TAKEOFF, FlightState.ROUTE):
             return False
-        return health.consecutive_position_rejections >= self.params.max_consecutive_rejections
+        return ekf.consecutive_position_rejections >= self.params.max_consecutive_rejections
 
     def _start_filter(self, fixes: list[PositionFix], notes: list[str]) -> ExtendedKalmanFilter | None:
         """Return the filter started at the newest fix with the latest attitude (velocity zero, P0), or None

@@ -52,6 +52,10 @@ def loop_figures(columns: dict[str, Any]) -> dict[str, float]:
     pipeline = np.asarray(columns["pipeline_ms"], dtype=np.float64)
     out["added_latency_ms_median"] = _percentile(pipeline, 50)
     out["added_latency_ms_p90"] = _percentile(pipeline, 90)
+    # How fresh the autopilot's attitude was when a tick used it, and the daemon's CPU (% of one core).
+    out["attitude_age_ms_median"] = _percentile(np.asarray(columns["att_age_ms"], dtype=np.float64), 50)
+    out["attitude_age_ms_p90"] = _percentile(np.asarray(columns["att_age_ms"], dtype=np.float64), 90)
+    out["daemon_cpu_percent_median"] = _percentile(np.asarray(columns["cpu_pct"], dtype=np.float64), 50)
     return out
 
 

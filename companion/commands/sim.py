@@ -154,6 +154,11 @@ def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
             f"p90 {ms('latency_ms_p90')}; added by the daemon (frame -> setpoint) "
             f"median {ms('added_latency_ms_median')}"
         )
+        print(
+            f"  cpu          daemon {m.get('daemon_cpu_percent_median') or float('nan'):.0f} % of one core "
+            f"(median over the flight); autopilot attitude age when used median "
+            f"{ms('attitude_age_ms_median')}, p90 {ms('attitude_age_ms_p90')}"
+        )
         print(f"  report       {result.log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")
     if args.json and m:
         args.json.write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")

@@ -377,6 +377,16 @@ class ExtendedKalmanFilter:
         w = x[DIST] if self.n == N_STATE_DISTURBANCE else np.zeros(3)
         return VehicleState(self._t, x[POS], x[VEL], x[EUL], x[EUL_RATE], w)
 
+    def finite(self) -> bool:
+        """Return whether x and P are finite and P's diagonal positive (health().finite, cheaply)."""
+        P = self._P
+        return bool(np.isfinite(self._x).all() and np.isfinite(P).all() and (np.diag(P) > 0.0).all())
+
+    @property
+    def consecutive_position_rejections(self) -> int:
+        """Return how many camera fixes in a row the gate has refused."""
+        return self._position.consecutive_rejections
+
     def health(self) -> EstimatorHealth:
         """Return the filter's health record at its current time."""
         pos, att = self._position, self._attitude

@@ -283,22 +283,29 @@ def process_noise_covariance(
     and euler <- rate <- (euler-accel noise), no feedback inside the step.
     """
     if model is not None:
-        # Cached on a 0.1 ms grid of step lengths: scipy's expm costs 0.1-8 ms, and the daemon's steps are
-        # as irregular as real time (every one a new length), so an exact key would recompute it on almost
-        # every predict. Q grows linearly with h at these steps (the v and rate variances are q h): the
-        # grid value is scaled by h / h_grid, which is exact for those terms and off by < 0.5 % elsewhere
-        # at 10 ms. Steps on the grid (the lockstep's 10 ms, 5 ms) use their exact Q.
+        # Exact on a 1 ms grid of step lengths, linear in between: scipy's expm costs 0.1-8 ms (a Pi: ~10x),
+        # and the daemon's steps are as irregular as real time (every one a new length). Q is smooth in h
+        # (its v and rate variances grow as q h): between grid points linear interpolation is off by
+        # < 0.1 % at 10 ms; below 1 ms the grid value is scaled by h / 1 ms. About 40 expm calls per noise
+        # setting in a daemon's life instead of one per 0.1 ms of step length; the lockstep's 10 ms and
+        # 5 ms steps lie on the grid and use their exact Q.
         att = model.attitude
-        h_grid = max(round(h_s, 4), Q_GRID_S)
-        Q = _van_loan_q(
+        key = (
             (noise.acceleration_psd, noise.euler_acceleration_psd, noise.disturbance_psd),
             model.drag_n_per_m_s / model.mass_kg,
             tuple(zip(att.time_constant_s, att.damping, strict=True)),
-            h_grid,
-            n,
         )
-        scale = h_s / h_grid
-        return Q * scale if abs(scale - 1.0) > 1e-9 else Q.copy()
+        k = h_s / Q_GRID_S
+        lo = math.floor(k + 1e-9)
+        if lo < 1:
+            return _van_loan_q(*key, Q_GRID_S, n) * (h_s / Q_GRID_S)
+        Q_lo = _van_loan_q(*key, lo * Q_GRID_S, n)
+        frac = k - lo
+        if frac < 1e-9:
+            return Q_lo.copy()
+        Q_hi = _van_loan_q(*key, (lo + 1) * Q_GRID_S, n)
+        out: FloatArray = Q_lo + (Q_hi - Q_lo) * frac
+        return out
     h, h2, h3 = h_s, h_s**2, h_s**3
     Q = np.zeros((n, n))
     qa, qe = noise.acceleration_psd, noise.euler_acceleration_psd
@@ -346,7 +353,7 @@ def _linear_matrix(kd: float, attitude: tuple[tuple[float, float], ...], n: int)
 
 
 #: Grid of step lengths on which the exact process noise is computed and cached, s.
-Q_GRID_S = 1e-4
+Q_GRID_S = 1e-3
 
 
 @functools.lru_cache(maxsize=512)
