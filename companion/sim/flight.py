@@ -28,6 +28,7 @@ from companion.executive import FlightState, LoadPlan, Plan, Request, Start
 from companion.flight import AutopilotStatus, FlightCore, TickInput
 from companion.link import px4
 from companion.link.codec import MavlinkMessage
+from companion.link.mavlink_link import stream_requests
 from companion.link.telemetry import LandedState, attitude_from_attitude, imu_from_highres
 from companion.messages import AttitudeSample, ImuSample, PositionFix
 from companion.missions import load_and_plan, mission_plan
@@ -149,6 +150,9 @@ class FlightSim:
         self._imu: ImuSample | None = None
         self._fixes: list[PositionFix] = []
         self.events: list[tuple[float, str]] = []
+        # What the link asks of PX4 on connecting: attitude and IMU at our rates, the rest stopped.
+        for msg_id, rate in stream_requests(config.link):
+            self.vehicle.handle(px4.set_message_interval_command(msg_id, rate).message(1, 1))
 
     def _send_down(self, t: float, msg: MavlinkMessage | PositionFix, delay: tuple[float, float]) -> None:
         self._n += 1
