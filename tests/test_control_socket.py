@@ -144,3 +144,49 @@ def test_that_the_human_status_says_what_is_wrong_with_the_estimate() -> None:
     )
     assert "estimator    NOT READY (no fix for 3.0 s), last fix 3.0 s ago" in text
     assert "estimator    ok," in format_status({"estimator": {"ok": True, "problem": "", "fix_age_s": 0.04}})
+
+
+@pytest.mark.parametrize(
+    ("after", "code", "said"),
+    [
+        ({"state": "engaged", "reason": "OFFBOARD engaged"}, 0, "OFFBOARD engaged: taking off"),
+        (
+            {"state": "fell_back", "reason": "estimator not ready (position sigma 0.183 m > 0.15)"},
+            1,
+            "start failed: estimator not ready (position sigma 0.183 m > 0.15)",
+        ),
+    ],
+)
+def test_that_companion_start_waits_for_offboard_and_says_why_a_start_fell_back(
+    tmp_path: Path, after: dict[str, Any], code: int, said: str
+) -> None:
+    # A daemon whose start engages (or falls back) on the third status poll after it was accepted.
+    path = tmp_path / "c.sock"
+    polls = {"n": 0}
+
+    async def daemon(req: dict[str, Any]) -> dict[str, Any]:
+        if req["cmd"] == "start":
+            return {"ok": True, "message": "starting", "start_id": 4}
+        polls["n"] += 1
+        start = {"id": 4, "state": "engaging", "reason": ""} if polls["n"] < 3 else {"id": 4, **after}
+        return {"ok": True, "state": "engaging", "last_start": start}
+
+    async def main() -> subprocess.CompletedProcess[str]:
+        server = ControlServer(path, daemon)
+        await server.start()
+        try:
+            return await asyncio.to_thread(
+                subprocess.run,
+                [sys.executable, "-m", "companion.cli", "start", "--socket", str(path), "--wait", "30"],
+                capture_output=True,
+                text=True,
+                cwd=ROOT,
+                timeout=120,
+            )
+        finally:
+            await server.close()
+
+    proc = asyncio.run(main())
+    assert proc.returncode == code, proc.stdout + proc.stderr
+    assert said in proc.stdout + proc.stderr
+    assert polls["n"] >= 3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,14 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         _socket_option(p)
         if name == "status":
             p.add_argument("--json", action="store_true", help="print the raw status object")
+        if name == "start":
+            p.add_argument(
+                "--wait",
+                type=float,
+                default=30.0,
+                metavar="S",
+                help="wait this long for OFFBOARD to engage (exit 1 if the start falls back; 0: do not wait)",
+            )
         p.set_defaults(run=run, op=name)
 
 
@@ -77,9 +86,29 @@ def format_status(s: dict[str, Any]) -> str:
         )
     for name, q in s.get("queues", {}).items():
         lines.append(f"queue        {name}: {q}")
+    start = s.get("last_start")
+    if start:
+        why = f": {start['reason']}" if start.get("reason") else ""
+        lines.append(f"last start   #{start.get('id')} {start.get('state')}{why}")
     if s.get("flights_completed") is not None:
         lines.append(f"flights      {s['flights_completed']} completed; last: {s.get('last_outcome') or '-'}")
     return "\n".join(lines)
+
+
+def wait_for_start(args: argparse.Namespace, start_id: int, wait_s: float) -> int:
+    """Follow start ``start_id`` until OFFBOARD engages (0) or the start falls back (1, printing why)."""
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        start = call(args, {"cmd": "status"}).get("last_start") or {}
+        if start.get("id") == start_id and start.get("state") == "engaged":
+            print("OFFBOARD engaged: taking off")
+            return 0
+        if start.get("id") == start_id and start.get("state") == "fell_back":
+            print(f"companion: start failed: {start.get('reason') or 'the start fell back'}", file=sys.stderr)
+            return 1
+        time.sleep(0.1)
+    print(f"still engaging after {wait_s:g} s (waiting for OFFBOARD: the pilot's switch, or PX4)")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     reply = call(args, {"cmd": args.op})
     if args.op == "status":
         print(json.dumps(reply, indent=2, default=str) if args.json else format_status(reply))
-    else:
-        print(reply.get("message", "ok"), file=sys.stdout)
+        return 0
+    print(reply.get("message", "ok"), file=sys.stdout)
+    if args.op == "start" and args.wait > 0 and isinstance(reply.get("start_id"), int):
+        return wait_for_start(args, int(reply["start_id"]), args.wait)
     return 0

@@ -147,6 +147,9 @@ class Daemon:
         #: When each camera frame was handed to the daemon (by frame sequence number), for the latency split.
         self._delivered: dict[int, float] = {}
         self._last_decision: Decision | None = None
+        #: The last operator start: its number, and what became of it (see _on_state_change).
+        self._start: dict[str, Any] | None = None
+        self._starts = 0
         #: When the current (or last) route started on the daemon clock: the epoch of camera fault windows.
         self._route_started_s: float | None = None
         self.camera_faults: Any = None
@@ -325,6 +328,16 @@ class Daemon:
     def _on_state_change(self, now: float, previous: FlightState, new: FlightState) -> None:
         if new is FlightState.ROUTE:
             self._route_started_s = now
+        if previous is FlightState.ENGAGING and self._start is not None:
+            # What became of the operator's start: engaged, or fell back and why (companion start waits
+            # for this and prints it; status keeps the last one).
+            engaged = new is FlightState.TAKEOFF
+            self._start = {
+                **self._start,
+                "state": "engaged" if engaged else "fell_back",
+                "reason": self.executive.reason,
+                "t_s": round(now, 3),
+            }
         if new in _LOGGED and self.flight_log is None:
             self._open_flight_log(now)
         elif new not in _LOGGED and self.flight_log is not None:
@@ -541,7 +554,14 @@ class Daemon:
             if why is not None:
                 return {"ok": False, "error": f"start refused: {why}"}
             self.pending.append(Start())
-            return {"ok": True, "message": "starting"}
+            self._starts += 1
+            self._start = {
+                "id": self._starts,
+                "state": "engaging",
+                "reason": "",
+                "t_s": round(self.clock.now(), 3),
+            }
+            return {"ok": True, "message": "starting", "start_id": self._starts}
         if cmd == "abort":
             self.pending.append(Abort("operator abort"))
             return {"ok": True, "message": "abort requested"}
@@ -626,6 +646,7 @@ class Daemon:
             "queues": queues,
             "flights_completed": self.executive.flights_completed,
             "last_outcome": self.executive.last_outcome,
+            "last_start": self._start,
             "flight_log": None if self.flight_log is None else str(self.flight_log.directory),
             "previous_run": self.previous_flight,
         }
