@@ -1,4 +1,10 @@
-"""The mission executive as a pure state machine, driven by a scripted vehicle."""
+"""The mission executive as a pure state machine, driven against the embedded PX4-like vehicle.
+
+The vehicle is :class:`companion.sim.vehicle.SimulatedVehicle` stepped in-process: PX4's rules apply
+(OFFBOARD only with setpoints streaming, no arming in LAND, the land detector, auto-disarm), and it flies
+the executive's reference through the full-order law on its true state (the estimator is not under test
+here: the observation's position is the truth plus ``estimate_offset_m``).
+"""
 
 from __future__ import annotations
 
@@ -7,9 +13,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pytest
 
+from companion import frames
+from companion.config import control_law, load_config, thrust_map
+from companion.control.command import ControlLaw
+from companion.control.thrust import ThrustMap
 from companion.executive import (
     MODE_LAND,
-    MODE_OFFBOARD,
     Abort,
     Command,
     Decision,
@@ -27,55 +36,100 @@ from companion.executive import (
     Start,
     step,
 )
+from companion.link import px4
+from companion.link.telemetry import LandedState
 from companion.planning.reference import HoverReference
+from companion.sim.scenarios import load_scenario
+from companion.sim.vehicle import SimulatedVehicle, VehicleSimConfig
+from companion.state import EUL, EUL_RATE, POS, VEL, VehicleState
 
 DT = 0.01
+PHYSICS_STEPS = 3  # 300 Hz
 PLAN = Plan(
     "square", HoverReference((1.0, 0.0, 1.0), 5.0), geofence_min_m=(-1, -1, 0), geofence_max_m=(3, 3, 3)
 )
 
 
 @dataclass
-class FakeVehicle:
-    """Reacts to the executive's requests one tick later, like PX4 would after an ACK."""
+class Px4Vehicle:
+    """The embedded PX4-like vehicle, answering the executive's requests and flying its setpoints."""
 
-    mode: str = "AUTO.LOITER"
-    armed: bool = False
-    landed: bool = True
-    position: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0]))
+    sim: SimulatedVehicle
+    law: ControlLaw
+    thrust: ThrustMap
+    #: PX4 ignores us (commands lost on the link).
+    deaf: bool = False
     requests_seen: list[Request] = field(default_factory=list)
 
-    def apply(self, decision: Decision) -> None:
+    @classmethod
+    def create(cls, **sim_options: object) -> Px4Vehicle:
+        config = load_config()
+        options = {"physics_rate_hz": PHYSICS_STEPS / DT, "rc_available": True, **sim_options}
+        sim = SimulatedVehicle(load_scenario("paper-fig4"), VehicleSimConfig(**options))  # type: ignore[arg-type]
+        return cls(sim, control_law(config), thrust_map(config))
+
+    def command(self, cmd: px4.CommandLong) -> int:
+        """Send a COMMAND_LONG as the link would; return PX4's MAV_RESULT."""
+        replies = self.sim.handle(cmd.message(1, 1))
+        return int(replies[0].result) if replies else -1
+
+    @property
+    def mode(self) -> str:
+        mode = px4.mode_of_heartbeat(self.sim.heartbeat())
+        return mode.name if mode is not None else "NONE"
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.sim.armed)
+
+    @property
+    def landed(self) -> bool:
+        return self.sim.landed_state() is LandedState.ON_GROUND
+
+    @property
+    def position(self) -> np.ndarray:
+        return frames.ned_to_enu(self.sim.x[POS])
+
+    def true_state(self, t_s: float) -> VehicleState:
+        x = self.sim.x
+        euler = frames.euler_ned_to_enu(x[EUL])
+        rates = frames.euler_rates_from_body_rates(
+            euler, frames.frd_to_flu(frames.body_rates_from_euler_rates(x[EUL], x[EUL_RATE]))
+        )
+        return VehicleState(t_s, frames.ned_to_enu(x[POS]), frames.ned_to_enu(x[VEL]), euler, rates)
+
+    def apply(self, decision: Decision, t_s: float) -> None:
         for r in decision.requests:
             self.requests_seen.append(r)
+            if self.deaf:
+                continue
             if r is Request.ARM:
-                self.armed = True
-            elif r is Request.OFFBOARD and decision.stream:
-                self.mode = MODE_OFFBOARD
-            elif r is Request.LAND:
-                self.mode = MODE_LAND
-        if self.mode == MODE_LAND and self.armed:
-            self.position[2] = max(0.0, self.position[2] - 0.05)
-            if self.position[2] == 0.0:
-                self.landed, self.armed = True, False
-        elif decision.reference is not None and self.mode == MODE_OFFBOARD:
-            # A perfect controller: the vehicle is where the reference says.
-            self.position = decision.reference.sample(self.t).position_m.copy()
-            self.landed = self.position[2] < 0.02
-
-    t: float = 0.0
+                self.command(px4.arm_command(True))
+            elif r is Request.OFFBOARD:
+                self.command(px4.set_mode_command(px4.OFFBOARD))
+            else:
+                self.command(px4.land_command())
+        if decision.stream and decision.reference is not None:
+            ref = decision.reference.sample(t_s + self.law.lookahead_s)
+            cmd = self.law.command(self.true_state(t_s), ref)
+            norm = self.thrust.normalise(cmd.thrust_n)
+            self.sim.handle(px4.set_attitude_target(cmd, norm, int(t_s * 1000), 1, 1))
+        for _ in range(PHYSICS_STEPS):
+            self.sim.step(DT / PHYSICS_STEPS)
 
 
 @dataclass
 class Harness:
     params: ExecutiveParams = field(default_factory=lambda: ExecutiveParams(engage=EngageMode.AUTO))
     state: ExecutiveState = field(default_factory=ExecutiveState)
-    vehicle: FakeVehicle = field(default_factory=FakeVehicle)
+    vehicle: Px4Vehicle = field(default_factory=Px4Vehicle.create)
     t: float = 0.0
     link_ok: bool = True
     estimator_ok: bool = True
     estimator_problem: str = ""
     fix_age_s: float = 0.05
+    #: The estimate's error: the observed position is the truth plus this (m, ENU).
+    estimate_offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     log: list[Decision] = field(default_factory=list)
 
     def tick(self, *commands: Command) -> Decision:
@@ -87,12 +141,11 @@ class Harness:
             landed=self.vehicle.landed,
             estimator_ok=self.estimator_ok,
             fix_age_s=self.fix_age_s,
-            position_m=self.vehicle.position.copy(),
+            position_m=self.vehicle.position + self.estimate_offset_m,
             estimator_problem=self.estimator_problem,
         )
         self.state, d = step(self.state, obs, tuple(commands), self.params)
-        self.vehicle.t = self.t
-        self.vehicle.apply(d)
+        self.vehicle.apply(d, self.t)
         self.log.append(d)
         self.t += DT
         return d
@@ -148,12 +201,14 @@ def test_that_setpoints_stream_for_the_prestream_time_before_arm_and_offboard_ar
 
 
 def test_that_the_reference_starts_at_the_current_estimate_when_offboard_engages() -> None:
-    h = ready()
-    h.vehicle.position = np.array([0.3, -0.2, 0.0])
+    h = Harness(vehicle=Px4Vehicle.create(start_position_m=(0.3, -0.2, 0.0)))
+    h.tick()
+    h.tick()
     h.tick(LoadPlan(PLAN), Start())
     d = h.run_until(FlightState.TAKEOFF)
     assert d.reference is not None
-    assert np.allclose(d.reference.sample(h.t - DT).position_m, [0.3, -0.2, 0.0])
+    assert np.allclose(d.reference.sample(h.t - DT).position_m, h.vehicle.position, atol=1e-9)
+    assert np.allclose(h.vehicle.position, [0.3, -0.2, 0.0], atol=0.01)
     assert np.allclose(d.reference.sample(h.t - DT).velocity_m_s, 0.0)
 
 
@@ -161,7 +216,7 @@ def test_that_a_whole_flight_takes_off_flies_the_route_lands_and_is_done() -> No
     h = ready()
     h.tick(LoadPlan(PLAN), Start())
     h.run_until(FlightState.ROUTE)
-    assert np.allclose(h.vehicle.position, [1.0, 0.0, 1.0], atol=1e-6)
+    assert np.allclose(h.vehicle.position, [1.0, 0.0, 1.0], atol=0.05)  # flown there, on PX4's rules
     h.run_until(FlightState.LANDING)
     d = h.tick()
     assert Request.LAND in d.requests and d.stream, "the hold streams until PX4 confirms LAND"
@@ -177,7 +232,7 @@ def test_that_leaving_offboard_hands_over_and_offboard_is_never_requested_again(
     h = ready()
     h.tick(LoadPlan(PLAN), Start())
     h.run_until(FlightState.ROUTE)
-    h.vehicle.mode = "POSCTL"  # the pilot takes over
+    assert h.vehicle.command(px4.set_mode_command(px4.POSCTL)) == 0  # the pilot takes over (RC)
     d = h.tick()
     assert d.state is FlightState.FAILSAFE and not d.stream
     n_offboard = h.vehicle.requests_seen.count(Request.OFFBOARD)
@@ -205,7 +260,7 @@ def test_that_each_failsafe_ends_the_flight_with_the_configured_action(
     elif fault == "estimator":
         h.estimator_ok, h.estimator_problem = False, "position sigma 0.200 m > 0.15"
     elif fault == "geofence":
-        h.vehicle.position = np.array([5.0, 0.0, 1.0])
+        h.estimate_offset_m = np.array([4.0, 0.0, 0.0])  # the estimate puts it 1.5 m outside the fence
     else:
         commands = (Abort(),)
     d = h.tick(*commands)
@@ -255,26 +310,31 @@ def test_that_shutdown_on_the_ground_may_exit_at_once() -> None:
 
 
 def test_that_in_pilot_mode_nothing_is_requested_and_the_pilot_switch_engages() -> None:
-    h = ready()
-    h.params = replace(h.params, engage=EngageMode.PILOT)
-    h.vehicle.armed, h.vehicle.landed = True, False  # the pilot took off in POSCTL
-    h.vehicle.mode = "POSCTL"
-    h.vehicle.position = np.array([0.5, 0.5, 0.8])
+    # The pilot took off in POSCTL and holds 0.8 m: the vehicle starts in the air, armed, in POSCTL.
+    vehicle = Px4Vehicle.create(start_position_m=(0.5, 0.5, 0.8))
+    h = Harness(params=ExecutiveParams(engage=EngageMode.PILOT), vehicle=vehicle)
+    assert vehicle.command(px4.arm_command(True)) == 0
+    assert vehicle.command(px4.set_mode_command(px4.POSCTL)) == 0
+    h.tick()
+    h.tick()
+    assert h.state.flight is FlightState.READY and not vehicle.landed
     h.tick(LoadPlan(PLAN), Start())
     for _ in range(1000):
         d = h.tick()
         assert d.stream and not d.requests and d.state is FlightState.ENGAGING
-    h.vehicle.mode = MODE_OFFBOARD
+    assert vehicle.mode == "POSCTL"  # the stream alone never takes the vehicle
+    assert vehicle.command(px4.set_mode_command(px4.OFFBOARD)) == 0  # the pilot's switch
     d = h.tick()
     assert d.state is FlightState.TAKEOFF and d.reset_controller
-    assert np.allclose(d.reference.sample(h.t - DT).position_m, [0.5, 0.5, 0.8])
+    assert np.allclose(d.reference.sample(h.t - DT).position_m, vehicle.position, atol=0.01)
+    assert np.allclose(vehicle.position, [0.5, 0.5, 0.8], atol=0.1)
 
 
 def test_that_land_requests_are_retried_and_bounded() -> None:
     h = ready()
     h.tick(LoadPlan(PLAN), Start())
     h.run_until(FlightState.ROUTE)
-    h.vehicle.apply = lambda decision: None  # type: ignore[method-assign] # PX4 ignores us
+    h.vehicle.deaf = True  # PX4 ignores us: the LAND requests are lost
     h.tick(Land())
     for _ in range(int(10.0 / DT)):
         h.tick()
