@@ -229,11 +229,43 @@ def test_that_plan_json_and_csv_carry_the_figures(tmp_path: Path) -> None:
     assert header[:4] == ["t_s", "phase", "s_m", "p_x_m"] and header[-1] == "curvature_1_m"
     assert {"v_y_m_s", "a_x_m_s2", "jerk_y_m_s3"} <= set(header)
     table = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert len(table) == math.floor(route.duration_s / 0.05 + 1e-9) + 1
+    assert len(table) == math.floor(route.duration_s / 0.05 + 1e-9) + 2  # every 0.05 s, then the end
     k = 123
     ref = route.sample(float(table[k, 0]))
     np.testing.assert_allclose(table[k, 3:6], ref.position_m, atol=1e-8)
     np.testing.assert_allclose(table[k, 12:15], ref.jerk_m_s3, atol=1e-7)
+
+
+PENTAGRAM = """\
+version: 1
+name: pentagram
+altitude_m: 1.0
+speed_m_s: 0.4
+max_normal_g: 0.3
+accel_m_s2: 0.5
+hold_before_s: 0.0
+hold_after_s: 0.0
+points: [[0.0, 2.0], [1.1756, -1.618], [-1.9021, 0.618], [1.9021, 0.618], [-1.1756, -1.618], [0.0, 2.0]]
+"""
+
+
+@pytest.mark.parametrize("dt", ["0.01", "0.05", "0.3"])
+def test_that_the_plan_csv_ends_on_the_routes_end_sample_when_the_route_ends_between_samples(
+    tmp_path: Path, dt: str
+) -> None:
+    path = write(tmp_path, PENTAGRAM)
+    out = tmp_path / "ref.csv"
+    proc = cli("plan", str(path), "--csv", str(out), "--dt", dt)
+    assert proc.returncode == 0, proc.stderr
+    _, route = load_and_plan(path)
+    assert route.duration_s / float(dt) % 1.0 > 1e-6  # the route really ends between two samples
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert table[-1, 0] == pytest.approx(route.duration_s, abs=1e-6)
+    np.testing.assert_allclose(table[-1, 3:5], [0.0, 2.0], atol=1e-6)  # the last turning point
+    np.testing.assert_allclose(table[-1, 6:8], 0.0, atol=1e-6)  # stopped there
+    steps = np.diff(table[:, 0])
+    np.testing.assert_allclose(steps[:-1], float(dt), atol=1e-6)
+    assert 0.0 < steps[-1] <= float(dt) + 1e-9
 
 
 def test_that_plan_refuses_an_infeasible_mission_in_one_line(tmp_path: Path) -> None:

@@ -111,9 +111,14 @@ def format_plan(summary: dict[str, Any]) -> str:
 
 
 def write_csv(route: Route, path: Path, dt_s: float) -> int:
-    """Write the reference sampled every ``dt_s`` (t, phase, s, p, v, a, jerk, curvature); return the rows."""
+    """Write the reference sampled every ``dt_s`` and at its end (t, phase, s, p, v, a, jerk, curvature);
+    return the rows."""
     n = math.floor(route.duration_s / dt_s + 1e-9) + 1
     t = np.arange(n) * dt_s
+    if route.duration_s - t[-1] > 1e-9:
+        # The route ends between two samples: end the table on its end, not up to dt_s before it.
+        t = np.append(t, route.duration_s)
+        n += 1
     m = route.sample_many(t)
     cols = [t, m.phase.astype(np.float64), m.arc_length_m]
     names = ["t_s", "phase", "s_m"]
