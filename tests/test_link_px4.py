@@ -93,6 +93,27 @@ def test_that_an_ack_finishes_its_command_and_in_progress_extends_it() -> None:
     assert tracker.on_ack(_ack(dialect.MAV_CMD_NAV_LAND, 0), 0.8) is None  # nothing pending
 
 
+def test_that_px4s_provisional_accepted_for_a_mode_switch_gives_way_to_the_commanders_verdict() -> None:
+    tracker = px4.CommandTracker(timeout_s=0.5, retries=1, verdict_wait_s=0.15)
+    offboard = px4.set_mode_command(px4.OFFBOARD)
+    tracker.start(offboard, 1, 1, now_s=0.0)
+    mode = dialect.MAV_CMD_DO_SET_MODE
+    assert tracker.on_ack(_ack(mode, dialect.MAV_RESULT_ACCEPTED), 0.010) is None  # the mavlink receiver's
+    assert tracker.settled(0.100) == []
+    assert tracker.poll(0.6) == ([], [])  # acknowledged: not resent while the verdict is awaited
+    done = tracker.on_ack(_ack(mode, dialect.MAV_RESULT_TEMPORARILY_REJECTED), 0.012)  # the commander's
+    assert done is not None and done[1] is px4.CommandResult.TEMPORARILY_REJECTED
+    # An autopilot that answers once: its ACCEPTED stands after the wait.
+    tracker.start(offboard, 1, 1, now_s=1.0)
+    assert tracker.on_ack(_ack(mode, dialect.MAV_RESULT_ACCEPTED), 1.01) is None
+    assert tracker.settled(1.10) == []
+    assert [(c.command, r) for c, r in tracker.settled(1.17)] == [(mode, px4.CommandResult.ACCEPTED)]
+    # Other commands are final at their first ACK.
+    tracker.start(px4.arm_command(), 1, 1, now_s=2.0)
+    done = tracker.on_ack(_ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, dialect.MAV_RESULT_ACCEPTED), 2.01)
+    assert done is not None and done[1] is px4.CommandResult.ACCEPTED
+
+
 def _thrust_axis_ned(q_ned: np.ndarray) -> np.ndarray:
     # The thrust pushes along -z of FRD.
     return -frames.rotation_matrix_from_quaternion(q_ned)[:, 2]

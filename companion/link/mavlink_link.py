@@ -241,6 +241,8 @@ class MavlinkLink:
             self._send(m)
         for cmd in expired:
             self._finish(cmd, CommandResult.TIMEOUT)
+        for cmd, result in self._tracker.settled(now):
+            self._finish(cmd, result)
         in_offboard = self._hb.mode == px4.OFFBOARD
         if self._watchdog.check(now, in_offboard) and self.config.stall_action == "land":
             self._log.error(

@@ -217,17 +217,25 @@ class PendingCommand:
     target_component: int
     attempts: int
     next_send_s: float
+    #: When a DO_SET_MODE got its mavlink receiver's ACCEPTED and waits for the commander's verdict.
+    provisional_s: float | None = None
 
 
 class CommandTracker:
-    """Sans-IO COMMAND_LONG retransmission: ``start`` -> bytes to send; ``on_ack``/``poll`` -> results.
+    """Sans-IO COMMAND_LONG retransmission: ``start`` -> bytes to send; ``on_ack``/``poll``/``settled`` ->
+    results.
 
     One outstanding command per MAV_CMD id (MAVLink's rule); IN_PROGRESS acks extend the deadline.
+    PX4 v1.16 acknowledges MAV_CMD_DO_SET_MODE twice: its mavlink receiver answers ACCEPTED at once, then
+    the commander its verdict (1-8 ms later on SITL), TEMPORARILY_REJECTED for an OFFBOARD it refuses. So
+    a first ACCEPTED for DO_SET_MODE is provisional: the next ACK decides, and without one ``settled``
+    reports ACCEPTED ``verdict_wait_s`` later (autopilots that answer once).
     """
 
-    def __init__(self, timeout_s: float = 0.5, retries: int = 3) -> None:
+    def __init__(self, timeout_s: float = 0.5, retries: int = 3, verdict_wait_s: float = 0.15) -> None:
         self.timeout_s = timeout_s
         self.retries = retries
+        self.verdict_wait_s = verdict_wait_s
         self.pending: dict[int, PendingCommand] = {}
         self.sent = 0
         self.retransmitted = 0
@@ -255,16 +263,32 @@ class CommandTracker:
         if result is CommandResult.IN_PROGRESS:
             p.next_send_s = now_s + self.timeout_s
             return None
+        if (
+            result is CommandResult.ACCEPTED
+            and p.command.command == dialect.MAV_CMD_DO_SET_MODE
+            and p.provisional_s is None
+        ):
+            p.provisional_s = now_s
+            return None
         del self.pending[p.command.command]
         return p.command, result
+
+    def settled(self, now_s: float) -> list[tuple[CommandLong, CommandResult]]:
+        """Return the provisionally accepted commands whose verdict did not come within verdict_wait_s."""
+        done: list[tuple[CommandLong, CommandResult]] = []
+        for key, p in list(self.pending.items()):
+            if p.provisional_s is not None and now_s - p.provisional_s >= self.verdict_wait_s:
+                del self.pending[key]
+                done.append((p.command, CommandResult.ACCEPTED))
+        return done
 
     def poll(self, now_s: float) -> tuple[list[MavlinkMessage], list[CommandLong]]:
         """Return (retransmissions due now, commands that timed out after the last retry)."""
         resend: list[MavlinkMessage] = []
         expired: list[CommandLong] = []
         for key, p in list(self.pending.items()):
-            if now_s < p.next_send_s:
-                continue
+            if now_s < p.next_send_s or p.provisional_s is not None:
+                continue  # (an acknowledged command waiting for its verdict is not resent)
             if p.attempts > self.retries:
                 del self.pending[key]
                 expired.append(p.command)
