@@ -17,7 +17,7 @@ from link_helpers import free_udp_port, link_config, vehicle_sim
 
 from companion.config import load_config
 from companion.control.command import AttitudeThrustCommand
-from companion.link import CommandResult, create_link, running
+from companion.link import CommandResult, create_link, px4, running
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.mavlink_link import MavlinkLink
 from companion.link.serial import SerialTransport
@@ -50,6 +50,46 @@ async def wait_for(predicate: object, timeout_s: float) -> bool:
     return bool(predicate())  # type: ignore[operator]
 
 
+async def wait_standby(link: object, timeout_s: float = 10.0) -> None:
+    """Wait until the vehicle says MAV_STATE_STANDBY: PX4 refuses to arm before its preflight checks pass."""
+    standby = int(dialect.MAV_STATE_STANDBY)
+    assert await wait_for(lambda: link.vehicle_status().system_status == standby, timeout_s)  # type: ignore[attr-defined]
+
+
+async def wait_preflight(sim: VehicleSimThread) -> None:
+    """Wait until the vehicle's preflight checks pass (for clients that cannot see MAV_STATE)."""
+    ready_s = sim.server.config.preflight_ready_s
+    assert await wait_for(lambda: sim.snapshot().t_s > ready_s + 0.1, ready_s + 10.0)
+
+
+@pytest.mark.asyncio
+async def test_that_mavsdks_own_offboard_example_arms_sets_one_attitude_and_starts_offboard() -> None:
+    # MAVSDK-Python's examples/offboard_attitude.py: arm, one set_attitude, offboard.start() - which PX4
+    # accepts (the setpoint is younger than COM_OF_LOSS_T; measured on SITL: started in 2 ms).
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync
+
+    with vehicle_sim() as (sim, port):
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await sdk.first_autopilot(10.0)
+            assert system is not None
+            await wait_preflight(sim)
+            action, offboard = ActionAsync(system), OffboardAsync(system)
+            await action.arm()
+            await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+            await offboard.start()  # raised OffboardError(COMMAND_DENIED) while a pre-stream was demanded
+            await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.6))
+            assert await wait_for(lambda: sim.snapshot().position_ned_m[2] < -0.3, 5.0)  # climbs
+            snap = sim.snapshot()
+            assert snap.mode_name == "OFFBOARD" and snap.armed
+            assert await offboard.is_active()
+        finally:
+            sdk.destroy()
+
+
 @pytest.mark.asyncio
 async def test_that_a_real_mavsdk_client_flies_the_vehicle_and_losing_it_triggers_offboard_loss() -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -64,9 +104,10 @@ async def test_that_a_real_mavsdk_client_flies_the_vehicle_and_losing_it_trigger
         assert system is not None
         assert await system.autopilot_type() == Autopilot.PX4
         action, offboard = ActionAsync(system), OffboardAsync(system)
+        await wait_preflight(sim)
         await action.arm()
         await offboard.set_attitude(Attitude(0.0, 0.0, 90.0, 0.6))  # facing east, climbing thrust
-        await asyncio.sleep(1.2)  # MAVSDK re-sends it at 20 Hz: the pre-stream PX4 wants
+        await asyncio.sleep(1.2)  # MAVSDK re-sends it at 20 Hz: the companion's pre-stream
         await offboard.start()
         assert await wait_for(lambda: sim.snapshot().position_ned_m[2] < -0.5, 5.0)  # climbs (NED z < 0)
         snap = sim.snapshot()
@@ -74,20 +115,25 @@ async def test_that_a_real_mavsdk_client_flies_the_vehicle_and_losing_it_trigger
         sdk.destroy()  # the client dies: no more setpoints
         assert await wait_for(lambda: sim.snapshot().mode_name != "OFFBOARD", 3.0)
         snap = sim.snapshot()
-        assert snap.mode_name == "AUTO.LOITER"  # COM_OBL_RC_ACT 0 (Position) without RC, with a position
-        assert snap.failsafe_events[-1] == "offboard loss -> AUTO.LOITER"
+        assert snap.mode_name == "POSCTL"  # COM_OBL_RC_ACT 0 (Position), flown without sticks (SITL: POSCTL)
+        assert snap.failsafe_events[-1] == "offboard loss -> POSCTL"
 
 
 @pytest.mark.asyncio
-async def test_that_offboard_without_a_prior_setpoint_stream_is_refused_with_temporarily_rejected() -> None:
+async def test_that_offboard_is_refused_without_a_fresh_setpoint_despite_px4s_first_accepted_ack() -> None:
     with vehicle_sim() as (sim, port):
         link = MavlinkLink(link_config(port))
         async with running(link):
             await link.wait_connected(5.0)
-            assert await link.request_offboard() is CommandResult.TEMPORARILY_REJECTED
+            assert await link.request_offboard() is CommandResult.ACCEPTED  # disarmed: PX4 takes any mode
+            assert await link.arm() is CommandResult.TEMPORARILY_REJECTED  # booting, then no signal for it
+            assert await link.set_mode(px4.AUTO_LOITER) is CommandResult.ACCEPTED
+            await wait_standby(link)
             assert await link.arm() is CommandResult.ACCEPTED
+            # PX4 acknowledges DO_SET_MODE twice: ACCEPTED from its mavlink receiver, then the commander's
+            # TEMPORARILY_REJECTED; the link reports the commander's.
             assert await link.request_offboard() is CommandResult.TEMPORARILY_REJECTED
-            await stream(link, 1.2, 0.3)
+            await stream(link, 0.05, 0.3)
             assert await link.request_offboard() is CommandResult.ACCEPTED
             assert sim.snapshot().mode_name == "OFFBOARD"
 
@@ -119,6 +165,7 @@ async def test_that_a_commanded_east_tilt_in_enu_moves_the_ned_vehicle_east() ->
         link = MavlinkLink(link_config(port))
         async with running(link):
             await link.wait_connected(5.0)
+            await wait_standby(link)
             assert await link.arm() is CommandResult.ACCEPTED
             await stream(link, 1.1, 0.6)
             assert await link.request_offboard() is CommandResult.ACCEPTED
@@ -169,6 +216,7 @@ async def test_that_the_mavsdk_backend_lands_a_stalled_controller_that_mavsdk_wo
         link = create_link(link_config(port, "backend=mavsdk", f"stall_action={stall_action}"))
         async with running(link):
             await link.wait_connected(10.0)
+            await wait_preflight(sim)
             assert await link.arm() is CommandResult.ACCEPTED
             await stream(link, 1.2, 0.6)
             assert await link.request_offboard() is CommandResult.ACCEPTED
@@ -215,9 +263,9 @@ async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> 
             gt = rx.truth.peek()
             assert gt is not None and gt.time_usec == 0
             snap = sim.snapshot()
-            assert np.allclose(
-                gt.position_m, [snap.position_ned_m[1], snap.position_ned_m[0], 0.0], atol=0.02
-            )
+            # SIH's float32 origin puts the resting vehicle 13.3 cm north, 1.5 cm east of the decimal one.
+            expected_enu = [snap.position_ned_m[1] + 0.015, snap.position_ned_m[0] + 0.133, 0.0]
+            assert np.allclose(gt.position_m, expected_enu, atol=0.02)
 
 
 @pytest.mark.asyncio
