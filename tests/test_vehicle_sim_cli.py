@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -11,6 +13,7 @@ from pathlib import Path
 from link_helpers import free_udp_port
 
 from companion.config import load_config
+from companion.sim.vehicle import udp_port_holders
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,6 +54,82 @@ def test_that_vehicle_sim_runs_until_sigint_and_exits_0() -> None:
             proc.wait()
         if proc.stderr:
             proc.stderr.close()
+
+
+def _vehicle_sim(port: int, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "companion.cli",
+            "vehicle-sim",
+            "--scenario",
+            "sih-quad",
+            "--port",
+            str(port),
+            "--companion-port",
+            str(free_udp_port()),
+            "--sim-set",
+            "truth_port=0",
+            "--sim-set",
+            f"truth_remote_port={free_udp_port()}",
+            *extra,
+        ],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_for_banner(proc: subprocess.Popen[str], timeout_s: float = 30.0) -> str:
+    t0 = time.monotonic()
+    line = ""
+    while "MAVLink on udp" not in line and time.monotonic() - t0 < timeout_s:
+        line = proc.stderr.readline() if proc.stderr else ""
+        if not line and proc.poll() is not None:
+            break
+    return line
+
+
+def test_that_vehicle_sim_on_a_taken_udp_port_names_the_port_and_its_holder_and_exits_1() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        proc = _vehicle_sim(port)
+        try:
+            _, err = proc.communicate(timeout=60)  # it used to hang here for ever
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 1, err
+    assert f"UDP port {port} on 127.0.0.1" in err and "already in use" in err
+    assert f"held by pid {os.getpid()} (" in err  # this test process holds it
+    assert "Traceback" not in err
+
+
+def test_that_vehicle_sim_ends_at_once_on_sigterm_and_on_sigint_and_exits_0() -> None:
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        proc = _vehicle_sim(0)
+        try:
+            assert "scenario sih-quad" in _wait_for_banner(proc)
+            proc.send_signal(sig)
+            assert proc.wait(timeout=10) == 0, sig
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if proc.stderr:
+                proc.stderr.close()
+
+
+def test_that_the_port_holder_is_found_from_proc_net_udp() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        holders = udp_port_holders(port)
+    assert len(holders) == 1 and holders[0].startswith(f"pid {os.getpid()} (")
+    assert udp_port_holders(port) == []  # closed: nobody holds it
 
 
 def test_that_a_bad_vehicle_sim_option_exits_2_naming_it() -> None:

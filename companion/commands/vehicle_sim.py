@@ -19,7 +19,7 @@ from companion.config import apply_override, decode, load_config, read_yaml
 from companion.errors import ConfigError
 from companion.log import configure_logging
 from companion.sim.scenarios import available_scenarios, load_scenario
-from companion.sim.vehicle import VehicleSimConfig, VehicleSimServer
+from companion.sim.vehicle import UdpPortInUseError, VehicleSimConfig, VehicleSimServer
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -66,7 +66,7 @@ def sim_config(args: argparse.Namespace) -> VehicleSimConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the vehicle until SIGINT/SIGTERM; exit 0."""
+    """Run the vehicle until SIGINT/SIGTERM (exit 0); a UDP port already taken ends it at once (exit 1)."""
     base = load_config(args.config, args.overrides)
     configure_logging(base.logging)
     scenario = load_scenario(args.scenario)
@@ -75,25 +75,39 @@ def run(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, server.request_stop)
+                loop.add_signal_handler(sig, stop.set)
         task = asyncio.create_task(server.run(), name="vehicle-sim")
-        await server.ready.wait()
-        print(
-            f"vehicle-sim: scenario {scenario.name}, MAVLink on udp {config.bind_host}:{server.port} "
-            f"(sending to {config.companion_host}:{config.companion_port} until a peer talks)"
-            + (
-                f", truth to {config.truth_remote_host}:{config.truth_remote_port}"
-                if config.truth_enabled
-                else ""
-            ),
-            file=sys.stderr,
-        )
-        await task
+        ready = asyncio.create_task(server.ready.wait(), name="vehicle-sim ready")
+        stopped = asyncio.create_task(stop.wait(), name="vehicle-sim stop")
+        try:
+            await asyncio.wait({task, ready, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            if ready.done() and not task.done():
+                print(
+                    f"vehicle-sim: scenario {scenario.name}, MAVLink on udp {config.bind_host}:{server.port} "
+                    f"(sending to {config.companion_host}:{config.companion_port} until a peer talks)"
+                    + (
+                        f", truth to {config.truth_remote_host}:{config.truth_remote_port}"
+                        if config.truth_enabled
+                        else ""
+                    ),
+                    file=sys.stderr,
+                )
+                await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            # A signal, whether the sockets are bound yet or not, ends the run.
+            server.request_stop()
+            await task
+        finally:
+            for t in (ready, stopped):
+                t.cancel()
 
     try:
         asyncio.run(main())
+    except UdpPortInUseError as exc:
+        print(f"companion vehicle-sim: {exc}", file=sys.stderr)
+        return 1
     except OSError as exc:
         print(f"companion vehicle-sim: cannot open UDP port: {exc.strerror or exc}", file=sys.stderr)
         return 1
