@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from companion.dynamics import PlantParams, WindField, plant_derivative_ned, rk4_step
+from companion.dynamics import Derivative, PlantParams, WindField, plant_derivative_ned
 from companion.state import EUL, EUL_RATE, POS, VEL
 
 FloatArray = npt.NDArray[np.float64]
@@ -58,17 +58,18 @@ class SihPhysics:
 
     def step(self, t_s: float, dt_s: float, u: FloatArray, torque: bool) -> None:
         """Advance by ``dt_s`` under input ``u``; ``torque`` False: no motor torque (disarmed, no thrust)."""
-        plant, wind = self.plant, self.wind_ned
+        plant = self.plant
+        wind = self.wind_ned(t_s)  # held over the step (4 ms): the wind field is smooth
 
         def f(tt: float, xx: FloatArray) -> FloatArray:
-            d: FloatArray = plant_derivative_ned(tt, xx, u, plant, wind)
+            d: FloatArray = plant_derivative_ned(tt, xx, u, plant, lambda _t: wind)
             if not torque:
                 d[EUL_RATE] = -xx[EUL_RATE] / RATE_DAMPING_TIME_S
             return d
 
         x = self.x
-        force_down = f(t_s, x)[5] > -STEADY_DESCENT_TOLERANCE * plant.gravity_m_s2
-        if x[2] > 0.0 and force_down:
+        k1 = f(t_s, x)
+        if x[2] > 0.0 and k1[5] > -STEADY_DESCENT_TOLERANCE * plant.gravity_m_s2:
 
             def rotation_only(tt: float, xx: FloatArray) -> FloatArray:
                 d = f(tt, xx)
@@ -76,13 +77,15 @@ class SihPhysics:
                 d[VEL] = 0.0
                 return d
 
-            x_new = rk4_step(rotation_only, t_s, x, dt_s)
+            k1[POS] = 0.0
+            k1[VEL] = 0.0
+            x_new = _rk4(rotation_only, t_s, x, dt_s, k1)
             if not self.grounded:
                 x_new[POS] = x[POS] + 0.5 * dt_s * x[VEL]
             x_new[VEL] = 0.0
             self.grounded = True
         else:
-            x_new = rk4_step(f, t_s, x, dt_s)
+            x_new = _rk4(f, t_s, x, dt_s, k1)
             self.grounded = False
         self.accel_ned = (x_new[VEL] - x[VEL]) / dt_s
         self.x = x_new
@@ -91,3 +94,13 @@ class SihPhysics:
     def euler_rad(self) -> FloatArray:
         """Return (roll, pitch, yaw) of FRD in NED, rad (yaw unwrapped, as integrated)."""
         return self.x[EUL]
+
+
+def _rk4(f: Derivative, t_s: float, x: FloatArray, dt_s: float, k1: FloatArray) -> FloatArray:
+    """Return classical RK4's x(t + dt) given the first stage ``k1 = f(t, x)`` (already evaluated)."""
+    h = dt_s
+    k2 = f(t_s + 0.5 * h, x + 0.5 * h * k1)
+    k3 = f(t_s + 0.5 * h, x + 0.5 * h * k2)
+    k4 = f(t_s + h, x + h * k3)
+    out: FloatArray = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return out

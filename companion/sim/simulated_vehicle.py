@@ -33,7 +33,7 @@ from companion.sim.px4_params import Px4Params
 from companion.sim.scenarios import Scenario
 from companion.sim.sih_truth import hil_state_quaternion, sih_origin
 from companion.sim.vehicle_config import VehicleSimConfig
-from companion.state import EUL, EUL_RATE, POS, VEL
+from companion.state import EUL, POS, VEL
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -176,7 +176,6 @@ class SimulatedVehicle:
         self.physics.step(t, dt_s, u, torque=u[0] > 0.0)
         self.t_s = t + dt_s
         x = self.physics.x
-        rates = frames.body_rates_from_euler_rates(x[EUL], x[EUL_RATE])
         self.land.update(
             LandDetectorInput(
                 t_s=self.t_s,
@@ -186,7 +185,7 @@ class SimulatedVehicle:
                 velocity_setpoint_down_m_s=cmd.velocity_setpoint_down_m_s,
                 velocity_down_m_s=float(x[5]),
                 speed_horizontal_m_s=math.hypot(float(x[3]), float(x[4])),
-                body_rate_xy_rad_s=math.hypot(float(rates[0]), float(rates[1])),
+                body_rate_xy_rad_s=_roll_pitch_rate(x),
                 specific_force_m_s2=float(np.linalg.norm(self.physics.specific_force_ned())),
                 height_m=-float(x[2]),
             )
@@ -255,3 +254,12 @@ class SimulatedVehicle:
             failsafe_events=tuple(self.failsafe_events),
             counters={**self.counters, **(counters or {})},
         )
+
+
+def _roll_pitch_rate(x: FloatArray) -> float:
+    """Return |(p, q)| of the body rates, rad/s, from the Euler angles and rates (Z-Y-X kinematics)."""
+    roll, pitch = float(x[6]), float(x[7])
+    droll, dpitch, dyaw = float(x[9]), float(x[10]), float(x[11])
+    p = droll - math.sin(pitch) * dyaw
+    q = math.cos(roll) * dpitch + math.sin(roll) * math.cos(pitch) * dyaw
+    return math.hypot(p, q)
