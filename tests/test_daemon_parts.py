@@ -8,6 +8,7 @@ import socket
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.channels import DropOldestQueue, LatestMailbox
@@ -159,37 +160,80 @@ def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> N
     assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)
 
 
-def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not(
-    tmp_path: Path,
-) -> None:
+def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not() -> None:
     from dataclasses import replace
 
     import numpy as np
 
-    from companion.config import ekf_initial_covariance, ekf_settings, load_config
-    from companion.daemon.app import Daemon
+    from companion.config import control_law, ekf_initial_covariance, ekf_settings, flight_params, load_config
     from companion.estimation import ExtendedKalmanFilter
+    from companion.flight import FlightCore
 
-    config = load_config(
-        overrides=[
-            f"daemon.control_socket={tmp_path / 'c.sock'}",
-            f"daemon.state_dir={tmp_path / 'state'}",
-            f"daemon.log_dir={tmp_path / 'logs'}",
-        ]
-    )
-    daemon = Daemon(config)
+    config = load_config()
+    core = FlightCore(flight_params(config), control_law(config))
     n = 15
     base = ExtendedKalmanFilter(
         ekf_settings(config), 0.0, np.zeros(n), ekf_initial_covariance(config), [4.0, 0.0, 0.0, 0.0]
     ).health()
-    fit = replace(base, position_sigma_m=0.05, last_fix_age_s=0.05)
+    fit = replace(base, position_sigma_m=0.05, last_fix_age_s=0.05, last_attitude_age_s=0.02)
     loose = replace(fit, position_sigma_m=0.2)
-    assert daemon._estimator_problem(replace(fit, t_s=1.0)) == ""
+    problem = core._estimator_problem
+    assert problem(replace(fit, t_s=1.0)) == ""
     # Above max_position_sigma_m (0.15) for less than sigma_grace_s (0.3 s): still fit to fly on.
-    assert [daemon._estimator_problem(replace(loose, t_s=t)) for t in (1.0, 1.1, 1.2)] == ["", "", ""]
-    assert daemon._estimator_problem(replace(fit, t_s=1.25)) == ""  # back down: the grace starts again
-    problems = [daemon._estimator_problem(replace(loose, t_s=t)) for t in (1.3, 1.5, 1.6)]
+    assert [problem(replace(loose, t_s=t)) for t in (1.0, 1.1, 1.2)] == ["", "", ""]
+    assert problem(replace(fit, t_s=1.25)) == ""  # back down: the grace starts again
+    problems = [problem(replace(loose, t_s=t)) for t in (1.3, 1.5, 1.6)]
     assert problems[:2] == ["", ""] and problems[2] == "position sigma 0.200 m > 0.15"
-    assert daemon._estimator_problem(replace(fit, t_s=2.0, last_fix_age_s=3.0)) == "no fix for 3.0 s"
-    assert daemon._estimator_problem(replace(fit, t_s=2.0, finite=False)) == "not finite"
-    assert daemon._estimator_problem(None) == "no estimate yet"
+    assert problem(replace(fit, t_s=2.0, last_fix_age_s=3.0)) == "no fix for 3.0 s"
+    assert problem(replace(fit, t_s=2.0, finite=False)) == "not finite"
+    assert problem(None) == "no estimate yet"
+    # A stale input is named as one, not as a filter that failed.
+    assert problem(replace(fit, t_s=2.0, last_attitude_age_s=0.8)) == "autopilot attitude stale (0.80 s old)"
+
+
+def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> None:
+    from companion.daemon.clock import Tick
+
+    def run(ticks: list[tuple[float, int]]) -> str:
+        stats = LoopStats()
+        for k, (late_s, skipped) in enumerate(ticks):
+            stats.record(Tick(k, k * 0.01, k * 0.01 + late_s, late_s, skipped))
+        return stats.starvation()
+
+    assert run([(0.0005, 0)] * 200) == ""
+    assert run([(0.0005, 0)] * 150 + [(0.1, 10)] + [(0.0005, 0)] * 49) == ""  # one 0.1 s host stall
+    assert run([(0.012, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 12.0 ms")
+    assert run([(0.001, 1)] * 200).startswith("CPU starvation: 200 of 400 ticks skipped")
+    assert run([(0.012, 0)] * 100) == ""  # not judged before ~2 s of ticks
+
+
+def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:
+    from companion.executive import (
+        ENGAGED,
+        ExecutiveState,
+        FlightState,
+        Observation,
+        Plan,
+        step,
+    )
+    from companion.planning.reference import HoverReference
+
+    plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 10.0))
+    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
+    assert state.flight in ENGAGED
+    obs = Observation(
+        t_s=1.0,
+        link_ok=True,
+        vehicle_mode="OFFBOARD",
+        armed=True,
+        landed=False,
+        estimator_ok=True,
+        fix_age_s=0.05,
+        position_m=np.array([0.0, 0.0, 1.0]),
+        cpu_problem="CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms",
+    )
+    state, decision = step(state, obs)
+    assert state.flight is FlightState.LANDING
+    assert decision.events[-1].endswith(
+        "failsafe (CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms): land"
+    )
