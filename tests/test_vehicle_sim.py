@@ -450,6 +450,8 @@ def test_that_set_message_interval_changes_and_stops_a_stream() -> None:
     assert command(v, px4.set_message_interval_command(dialect.MAVLINK_MSG_ID_ODOMETRY, 0.0)) == 0
     counts = _count_streams(v, 2.0)
     assert abs(counts["ATTITUDE"] - 100) <= 2 and "ODOMETRY" not in counts
+    # The daemon stops PX4 streams this vehicle never sends: accepted, as PX4 has them.
+    assert command(v, px4.set_message_interval_command(dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0.0)) == 0
 
 
 def test_that_autopilot_version_and_params_answer_like_px4() -> None:

@@ -256,8 +256,11 @@ class MavlinkSurface:
         if msg_id == dialect.MAVLINK_MSG_ID_HEARTBEAT:
             return int(dialect.MAV_RESULT_FAILED)  # PX4 keeps HEARTBEAT at 1 Hz (measured)
         name = dialect.mavlink_map[msg_id].msgname if msg_id in dialect.mavlink_map else None
+        if name is None:
+            return int(dialect.MAV_RESULT_FAILED)  # PX4: no such stream
         if name not in ONBOARD_STREAM_RATES_HZ:
-            return int(dialect.MAV_RESULT_UNSUPPORTED)
+            # PX4 has a stream for most messages; stopping one this vehicle never sends changes nothing.
+            return int(dialect.MAV_RESULT_ACCEPTED if interval_us < 0 else dialect.MAV_RESULT_UNSUPPORTED)
         if interval_us < 0:
             self.intervals_s[msg_id] = math.inf
         elif interval_us == 0:
