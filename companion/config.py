@@ -266,8 +266,10 @@ class VisionForwardConfig(Section, frozen=True):
 class GeodeticOriginConfig(Section, frozen=True):
     """Origin of the simulator's local frame (PX4 SIH: SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0)."""
 
-    latitude_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] = 47.397742
-    longitude_deg: Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)] = 8.545594
+    # SIH keeps SIH_LOC_LAT0/LON0 (47.397742, 8.545594) as float32: these are the values it projects from
+    # (decoding with the decimal ones puts the vehicle at rest 13.3 cm north and 1.5 cm east of 0, 0).
+    latitude_deg: Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)] = 47.397743225097656
+    longitude_deg: Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)] = 8.545594215393066
     altitude_m: float = 489.4
 
 

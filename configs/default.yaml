@@ -200,8 +200,8 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
     listen: udpin:127.0.0.1:19410       # where SIH (and companion vehicle-sim) send it
     rate_hz: 25.0             # SIH sends 25 Hz; another value is requested with SET_MESSAGE_INTERVAL (SITL: up to ~100 Hz)
     origin:                   # SIH's local-frame origin (SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0)
-      latitude_deg: 47.397742
-      longitude_deg: 8.545594
+      latitude_deg: 47.397743225097656   # SIH_LOC_LAT0 as SIH holds it (float32 of 47.397742): the vehicle at rest reads 0, 0
+      longitude_deg: 8.545594215393066   # SIH_LOC_LON0 (float32 of 8.545594)
       altitude_m: 489.4
   faults:                     # fault injection on the link's transport (testing only; pymavlink backend; companion/link/faults.py)
     enabled: false            # false: no effect at all

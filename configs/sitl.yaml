@@ -30,7 +30,7 @@ link:
     enabled: true             # SIH's truth for the flight log's figures, relayed by companion camera-sim (which owns 19410)
     listen: udpin:127.0.0.1:19411
     rate_hz: 25.0             # a relay: the camera process asks SIH for 100 Hz on 19410
-    origin: {latitude_deg: 47.397742, longitude_deg: 8.545594, altitude_m: 489.4}   # SIH_LOC_* defaults
+    origin: {latitude_deg: 47.397743225097656, longitude_deg: 8.545594215393066, altitude_m: 489.4}   # SIH_LOC_* as SIH's float32 holds them
 
 camera:
   source: ipc                 # frames from companion camera-sim (rendered from SIH's truth); the real detector finds the marker

@@ -196,7 +196,11 @@ def test_that_setpoints_stream_for_the_prestream_time_before_arm_and_offboard_ar
     assert all(streamed_before), "setpoints must already stream for >= 1 s"
     assert h.log[first_request_at].requests == (Request.ARM,)
     assert (first_request_at * DT) - t_start >= h.params.prestream_s - 1e-9
-    assert h.vehicle.requests_seen[:2] == [Request.ARM, Request.OFFBOARD]
+    # PX4 refuses to arm until its preflight checks pass (~2.5 s after boot): ARM is retried, and OFFBOARD is
+    # asked for only once armed.
+    seen = h.vehicle.requests_seen
+    first_offboard = seen.index(Request.OFFBOARD)
+    assert seen[0] is Request.ARM and set(seen[:first_offboard]) == {Request.ARM}
     assert d.reset_controller
 
 
@@ -310,11 +314,17 @@ def test_that_shutdown_on_the_ground_may_exit_at_once() -> None:
 
 
 def test_that_in_pilot_mode_nothing_is_requested_and_the_pilot_switch_engages() -> None:
-    # The pilot took off in POSCTL and holds 0.8 m: the vehicle starts in the air, armed, in POSCTL.
-    vehicle = Px4Vehicle.create(start_position_m=(0.5, 0.5, 0.8))
+    # The pilot armed after PX4's preflight checks and flew up in POSCTL to hold 0.8 m (the sticks are not
+    # modelled: the vehicle is put at 0.8 m and POSCTL entered there, holding it).
+    vehicle = Px4Vehicle.create(start_position_m=(0.5, 0.5, 0.0))
     h = Harness(params=ExecutiveParams(engage=EngageMode.PILOT), vehicle=vehicle)
+    for _ in range(int(3.0 / DT) * PHYSICS_STEPS):
+        vehicle.sim.step(DT / PHYSICS_STEPS)
     assert vehicle.command(px4.arm_command(True)) == 0
+    vehicle.sim.x[POS] = frames.enu_to_ned([0.5, 0.5, 0.8])
     assert vehicle.command(px4.set_mode_command(px4.POSCTL)) == 0
+    for _ in range(int(2.0 / DT) * PHYSICS_STEPS):  # holding: the land detector sees it in the air
+        vehicle.sim.step(DT / PHYSICS_STEPS)
     h.tick()
     h.tick()
     assert h.state.flight is FlightState.READY and not vehicle.landed

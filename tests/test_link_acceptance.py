@@ -263,8 +263,8 @@ async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> 
             gt = rx.truth.peek()
             assert gt is not None and gt.time_usec == 0
             snap = sim.snapshot()
-            # SIH's float32 origin puts the resting vehicle 13.3 cm north, 1.5 cm east of the decimal one.
-            expected_enu = [snap.position_ned_m[1] + 0.015, snap.position_ned_m[0] + 0.133, 0.0]
+            # Decoded with SIH's float32 origin (the default), the resting vehicle reads where it is.
+            expected_enu = [snap.position_ned_m[1], snap.position_ned_m[0], 0.0]
             assert np.allclose(gt.position_m, expected_enu, atol=0.02)
 
 

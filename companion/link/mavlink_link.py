@@ -291,7 +291,9 @@ class MavlinkLink:
             self._finish(cmd, CommandResult.TIMEOUT)
         for cmd, result in self._tracker.settled(now):
             self._finish(cmd, result)
-        in_offboard = self._hb.mode == px4.OFFBOARD
+        # Armed only: after a landing disarm PX4 reports its mode from before LAND again (OFFBOARD), and a
+        # disarmed vehicle needs no LAND.
+        in_offboard = self._hb.mode == px4.OFFBOARD and self._hb.armed
         if self._watchdog.check(now, in_offboard) and self.config.stall_action == "land":
             self._log.error(
                 "setpoints stopped in OFFBOARD: commanding LAND", timeout_s=self._watchdog.timeout_s

@@ -131,7 +131,7 @@ class MavsdkLink:
             while True:
                 now = self.clock()
                 if (
-                    self._watchdog.check(now, self._mode == px4.OFFBOARD)
+                    self._watchdog.check(now, self._mode == px4.OFFBOARD and self._armed)
                     and self.config.stall_action == "land"
                 ):
                     await self._stall_failsafe()

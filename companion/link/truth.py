@@ -45,7 +45,7 @@ class TruthReceiver:
             ),
         )
         self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
-        self.received = 0
+        self._decoded = 0
         self._rate_result: px4.CommandResult | None = None
         #: Thread CPU time spent receiving, s.
         self.receive_cpu_s = 0.0
@@ -68,10 +68,15 @@ class TruthReceiver:
         for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":
-                self.received += 1
+                self._decoded += 1
                 self.truth.put(ground_truth_from_hil(msg, now, self.origin))
             elif name == "COMMAND_ACK" and int(msg.command) == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
                 self._rate_result = px4.CommandResult(int(msg.result))
+
+    @property
+    def received(self) -> int:
+        """Return how many truth samples arrived (decoded, or skipped for a newer one in the same batch)."""
+        return self._decoded + self.codec.counters.superseded
 
     @property
     def rate_request_result(self) -> px4.CommandResult | None:
