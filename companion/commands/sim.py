@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -107,14 +108,9 @@ def run(args: argparse.Namespace) -> int:
 
 def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
     """Fly the scenario's mission with the real daemon against the simulated vehicle; exit 0 on success."""
-    from companion.sim.realtime import progress_line, run_realtime_sim
+    from companion.sim.realtime import run_realtime_sim
 
-    tty = sys.stdout.isatty()
-
-    def progress(status: dict[str, Any], elapsed_s: float) -> None:
-        if tty:
-            print("\r" + progress_line(status, elapsed_s), end="", flush=True)
-
+    progress = tty_progress()
     log_root = (args.log or Path.cwd()).resolve()
     result = run_realtime_sim(
         args.scenario or "paper-fig4",
@@ -126,35 +122,52 @@ def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
         timeout_s=args.timeout,
         progress=progress,
     )
-    if tty:
+    if progress is not None:
         print()
-    m = result.metrics
     name = args.scenario or "paper-fig4"
-    print(f"scenario {name} (law {m.get('law', '?')}), real time over UDP: {result.outcome}")
-    if m:
-
-        def mm(key: str) -> str:
-            v = m.get(key)
-            return "n/a" if v is None else f"{float(v) * 1000:.1f} mm"
-
-        print(f"  hover std    {mm('hover_std_m')}")
-        print(f"  tracking     RMS {mm('track_rms_m')}, max {mm('track_max_m')}")
-        print(f"  cross-track  RMS {mm('crosstrack_rms_m')}, max {mm('crosstrack_max_m')}")
-
-        def ms(key: str) -> str:
-            v = m.get(key)
-            return "n/a" if v is None else f"{float(v):.2f} ms"
-
-        print(
-            f"  loop         jitter p50 {ms('loop_jitter_p50_ms')}, p90 {ms('loop_jitter_p90_ms')}, "
-            f"p99 {ms('loop_jitter_p99_ms')}; {int(m.get('late_ticks_over_2ms') or 0)} ticks > 2 ms late"
-        )
-        print(
-            f"  latency      capture -> setpoint median {ms('latency_ms_median')}, "
-            f"p90 {ms('latency_ms_p90')}; added by the daemon (frame -> setpoint) "
-            f"median {ms('added_latency_ms_median')}"
-        )
-        print(f"  report       {result.log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")
-    if args.json and m:
-        args.json.write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+    print(f"scenario {name} (law {result.metrics.get('law', '?')}), real time over UDP: {result.outcome}")
+    print_flight_figures(result.metrics, result.log_dir)
+    if args.json and result.metrics:
+        args.json.write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
     return 0 if result.completed else 1
+
+
+def tty_progress() -> Callable[[dict[str, Any], float], None] | None:
+    """Return a progress callback that redraws one status line on a TTY (None when stdout is not one)."""
+    from companion.sim.session import progress_line
+
+    if not sys.stdout.isatty():
+        return None
+
+    def progress(status: dict[str, Any], elapsed_s: float) -> None:
+        print("\r" + progress_line(status, elapsed_s), end="", flush=True)
+
+    return progress
+
+
+def print_flight_figures(m: dict[str, Any], log_dir: Path | None) -> None:
+    """Print the figures of a real-time flight's metrics (``companion sim`` and ``companion sitl``)."""
+    if not m:
+        return
+
+    def mm(key: str) -> str:
+        v = m.get(key)
+        return "n/a" if v is None else f"{float(v) * 1000:.1f} mm"
+
+    def ms(key: str) -> str:
+        v = m.get(key)
+        return "n/a" if v is None else f"{float(v):.2f} ms"
+
+    print(f"  hover std    {mm('hover_std_m')}")
+    print(f"  tracking     RMS {mm('track_rms_m')}, max {mm('track_max_m')}")
+    print(f"  cross-track  RMS {mm('crosstrack_rms_m')}, max {mm('crosstrack_max_m')}")
+    print(
+        f"  loop         jitter p50 {ms('loop_jitter_p50_ms')}, p90 {ms('loop_jitter_p90_ms')}, "
+        f"p99 {ms('loop_jitter_p99_ms')}; {int(m.get('late_ticks_over_2ms') or 0)} ticks > 2 ms late"
+    )
+    print(
+        f"  latency      capture -> setpoint median {ms('latency_ms_median')}, "
+        f"p90 {ms('latency_ms_p90')}; added by the daemon (frame -> setpoint) "
+        f"median {ms('added_latency_ms_median')}"
+    )
+    print(f"  report       {log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")

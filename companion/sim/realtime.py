@@ -4,18 +4,15 @@
    sending HIL_STATE_QUATERNION truth like PX4's SIH);
 2. runs the daemon in this process with the synthetic camera (rendered from that truth, found by the real
    detector), the EKF, the executive in ``auto`` engage mode, and a control socket in a temporary directory;
-3. acts as the operator through that socket exactly as ``companion mission upload`` / ``start`` / ``status``
-   do: uploads the mission, starts it, follows it to the landing with a progress line on a TTY;
+3. acts as the operator through that socket (:mod:`companion.sim.session`, shared with ``companion sitl``):
+   uploads the mission, starts it, follows it to the landing with a progress line on a TTY;
 4. stops the daemon and the vehicle, writes the report (figures + metrics.json) of the flight log and
    returns the figures.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import json
-import math
 import os
 import signal
 import socket
@@ -23,18 +20,16 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from companion.config import Config, load_config
 from companion.daemon.app import Daemon
-from companion.daemon.control_socket import request
 from companion.errors import CompanionError, ConfigError
 from companion.missions import load_and_plan
-from companion.report import make_report
 from companion.sim.scenarios import RouteSpec, Scenario, load_scenario, resolve_mission
+from companion.sim.session import Progress, SimResult, fly, write_report
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -45,17 +40,6 @@ def free_udp_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
-
-
-@dataclass(frozen=True)
-class SimResult:
-    """What a real-time simulated flight produced."""
-
-    completed: bool
-    outcome: str
-    log_dir: Path | None
-    metrics: dict[str, Any]
-    wall_time_s: float
 
 
 def sim_config(
@@ -88,6 +72,8 @@ def sim_config(
 
 class VehicleProcess:
     """The ``companion vehicle-sim`` subprocess."""
+
+    name = "the simulated vehicle"
 
     def __init__(self, scenario: str, port: int, companion_port: int, truth_port: int, seed: int) -> None:
         self.args = [
@@ -125,66 +111,6 @@ class VehicleProcess:
             self._err.close()
 
 
-Progress = Callable[[dict[str, Any], float], None]
-
-
-async def _operate(
-    daemon: Daemon,
-    socket_path: Path,
-    mission_text: str,
-    mission_name: str,
-    timeout_s: float,
-    progress: Progress | None,
-    vehicle: VehicleProcess,
-) -> tuple[bool, str, str | None]:
-    """Act as the operator over the control socket; return (completed, outcome, flight log dir)."""
-
-    async def call(payload: dict[str, Any]) -> dict[str, Any]:
-        return await asyncio.to_thread(request, socket_path, payload, 10.0)
-
-    t0 = time.monotonic()
-    while not socket_path.exists():
-        if time.monotonic() - t0 > 10.0:
-            raise CompanionError("the daemon did not open its control socket within 10 s")
-        await asyncio.sleep(0.05)
-    reply = await call({"cmd": "mission.upload", "text": mission_text, "name": mission_name})
-    if not reply.get("ok"):
-        raise CompanionError(f"mission upload refused: {reply.get('error')}")
-    # Wait for link + estimator, then start.
-    while True:
-        status = await call({"cmd": "status"})
-        if status.get("state") in ("ready", "done"):
-            break
-        if not vehicle.alive():
-            raise CompanionError("the simulated vehicle exited")
-        if time.monotonic() - t0 > 30.0:
-            raise CompanionError(
-                f"not ready to fly within 30 s (state {status.get('state')}: {status.get('reason')})"
-            )
-        await asyncio.sleep(0.1)
-    reply = await call({"cmd": "start"})
-    if not reply.get("ok"):
-        raise CompanionError(f"start refused: {reply.get('error')}")
-    log_dir: str | None = None
-    started = time.monotonic()
-    while True:
-        await asyncio.sleep(0.2)
-        status = await call({"cmd": "status"})
-        log_dir = status.get("flight_log") or log_dir
-        if progress is not None:
-            progress(status, time.monotonic() - started)
-        state = status.get("state")
-        settled = state in ("done", "ready") and time.monotonic() - started > 2.0
-        if status.get("flights_completed", 0) >= 1 or settled:
-            outcome = str(status.get("last_outcome") or state)
-            return outcome == "route complete", outcome, log_dir
-        if not vehicle.alive():
-            return False, "the simulated vehicle exited", log_dir
-        if time.monotonic() - started > timeout_s:
-            await call({"cmd": "land"})
-            return False, f"timeout after {timeout_s:.0f} s", log_dir
-
-
 def run_realtime_sim(
     scenario_name: str = "paper-fig4",
     *,
@@ -207,7 +133,6 @@ def run_realtime_sim(
     else:
         mission_path = mission
     load_and_plan(mission_path)  # refuse a bad mission before starting anything
-    mission_text = mission_path.read_text(encoding="utf-8")
 
     vehicle_port, companion_port, truth_port = free_udp_port(), free_udp_port(), free_udp_port()
     wall0 = time.monotonic()
@@ -219,63 +144,16 @@ def run_realtime_sim(
         )  # fmt: skip
         vehicle = VehicleProcess(scenario_name, vehicle_port, companion_port, truth_port, seed)
         vehicle.start(run_dir / "vehicle-sim.log")
-        daemon = Daemon(config, scenario=scenario.name)
-
-        async def main() -> tuple[bool, str, str | None]:
-            task = asyncio.create_task(daemon.run(install_signal_handlers=False), name="daemon")
-            loop = asyncio.get_running_loop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, daemon.request_stop)
-            try:
-                op = asyncio.create_task(
-                    _operate(
-                        daemon,
-                        run_dir / "control.sock",
-                        mission_text,
-                        mission_path.name,
-                        timeout_s,
-                        progress,
-                        vehicle,
-                    )
-                )
-                done, _ = await asyncio.wait({task, op}, return_when=asyncio.FIRST_COMPLETED)
-                if op in done:
-                    result = op.result()
-                else:
-                    op.cancel()
-                    task.result()
-                    result = (False, "the daemon stopped", None)
-                return result
-            finally:
-                daemon.request_stop()
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(task, 60.0)
-
         try:
-            completed, outcome, flight_dir = asyncio.run(main())
+            daemon = Daemon(config, scenario=scenario.name)
+            flight = fly(daemon, mission_path, vehicle, timeout_s=timeout_s, progress=progress)
         finally:
             vehicle.stop()
         log_text = (run_dir / "vehicle-sim.log").read_text(errors="replace")[-2000:]
     metrics: dict[str, Any] = {}
-    path = Path(flight_dir) if flight_dir else None
+    path = flight.flight_dir
     if path is not None and (path / "flight.csv").exists():
-        metrics = make_report(path)
-        metrics["completed"] = completed
-        metrics["realtime_factor"] = 1.0
-        (path / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
-    elif not completed:
-        raise CompanionError(f"the flight did not happen ({outcome}); vehicle-sim said:\n{log_text}")
-    return SimResult(completed, outcome, path, metrics, time.monotonic() - wall0)
-
-
-def progress_line(status: dict[str, Any], elapsed_s: float) -> str:
-    """Return the one-line progress shown on a TTY while the simulated flight runs."""
-    loop = status.get("loop", {})
-    est = status.get("estimator", {})
-    link = status.get("link", {})
-    age = est.get("fix_age_s")
-    age_text = "-" if age is None or not math.isfinite(float(age)) else f"{float(age) * 1000:.0f} ms"
-    return (
-        f"[{elapsed_s:6.1f} s] {status.get('state', '?'):<10} vehicle {link.get('mode', '?'):<12} "
-        f"fix age {age_text:>7}  loop p50 {loop.get('lateness_p50_ms', math.nan):.2f} ms"
-    )
+        metrics = write_report(path, flight.completed, {"realtime_factor": 1.0})
+    elif not flight.completed:
+        raise CompanionError(f"the flight did not happen ({flight.outcome}); vehicle-sim said:\n{log_text}")
+    return SimResult(flight.completed, flight.outcome, path, metrics, time.monotonic() - wall0)
