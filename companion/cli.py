@@ -19,6 +19,7 @@ from companion.errors import CompanionError, ConfigError
 COMMAND_MODULES = (
     "companion.commands.run",
     "companion.commands.sim",
+    "companion.commands.sitl",
     "companion.commands.config_cmd",
     "companion.commands.report",
     "companion.commands.ops",
