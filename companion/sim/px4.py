@@ -20,6 +20,7 @@ from __future__ import annotations
 import errno
 import os
 import re
+import resource
 import shutil
 import signal
 import socket
@@ -82,7 +83,9 @@ class Px4Build:
 
     @classmethod
     def locate(cls, path: Path | str | None, environ: Mapping[str, str] | None = None) -> Px4Build:
-        """Return the build at ``path`` (else $COMPANION_PX4_BUILD); CompanionError naming what is missing."""
+        """Return the build at ``path`` (else $COMPANION_PX4_BUILD); CompanionError naming what is missing.
+
+        A PX4-Autopilot checkout is taken for its ``build/px4_sitl_default``."""
         env = os.environ if environ is None else environ
         text = str(path) if path is not None else env.get(BUILD_ENV, "")
         if not text:
@@ -91,6 +94,9 @@ class Px4Build:
                 "(a PX4-Autopilot build/px4_sitl_default directory)"
             )
         build = cls(Path(text).expanduser().resolve())
+        inside = cls(build.root / "build" / "px4_sitl_default")
+        if not build.px4.exists() and inside.px4.exists():
+            build = inside
         problem = build.problem()
         if problem is not None:
             raise CompanionError(f"PX4 build {build.root}: {problem}")
@@ -328,6 +334,11 @@ def sitl_ports(config: Config) -> dict[int, str]:
     return ports
 
 
+def _cpu_s(usage: resource.struct_rusage) -> float:
+    """Return the user + system CPU seconds of a resource usage record."""
+    return float(usage.ru_utime + usage.ru_stime)
+
+
 def run_px4_sitl(
     build: Px4Build,
     *,
@@ -349,6 +360,7 @@ def run_px4_sitl(
     load_and_plan(mission_path)  # refuse a bad mission before starting anything
     wall0 = time.monotonic()
     load0 = os.getloadavg()[0]  # real-time figures depend on what else the machine runs: say so
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     with tempfile.TemporaryDirectory(prefix="companion-sitl-") as tmp:
         run_dir = Path(tmp)
         config = sitl_config(
@@ -389,6 +401,9 @@ def run_px4_sitl(
             "outcome": flight.outcome,
             "host_loadavg_1m_start": load0,
             "host_loadavg_1m_end": os.getloadavg()[0],
+            "companion_cpu_s": _cpu_s(resource.getrusage(resource.RUSAGE_SELF)) - _cpu_s(cpu0),
+            "px4_cpu_s": _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN)),
+            "wall_s": time.monotonic() - wall0,
         }
         if path is None:
             if not flight.completed:

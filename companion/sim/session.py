@@ -173,6 +173,9 @@ def fly(
     """
     socket_path = Path(daemon.config.daemon.control_socket)
     mission_text = mission_path.read_text(encoding="utf-8")
+    # A flight that ends within a status poll never shows its log directory there: find it on disk.
+    log_root = daemon.log_root
+    before = set(log_root.glob("*")) if log_root.is_dir() else set()
 
     async def main() -> FlightOutcome:
         task = asyncio.create_task(daemon.run(install_signal_handlers=False), name="daemon")
@@ -204,6 +207,10 @@ def fly(
                 await asyncio.wait_for(task, 60.0)
 
     result = asyncio.run(main())
+    if result.flight_dir is None and log_root.is_dir():
+        new = sorted(set(log_root.glob("*")) - before)
+        if new:
+            result = replace(result, flight_dir=new[-1])
     if result.completed or result.flight_dir is None:
         return result
     # The daemon has closed the flight log: its events name the transition that ended the flight.
