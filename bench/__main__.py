@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "soak"]
-#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30).
-OPT_IN = {"soak"}
+GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "soak", "px4"]
+#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30;
+#: px4 needs a PX4 SITL build in COMPANION_PX4_BUILD and flies real-time flights on it).
+OPT_IN = {"soak", "px4"}
 
 
 def machine() -> dict[str, Any]:

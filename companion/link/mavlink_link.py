@@ -320,6 +320,10 @@ class MavlinkLink:
     def _send(self, msg: MavlinkMessage) -> bool:
         return self._transport.send(self.codec.pack(msg))
 
+    def send_message(self, msg: MavlinkMessage) -> bool:
+        """Send any MAVLink message on this link now (tools, benches); return False if it was not sent."""
+        return self._send(msg)
+
     def _time_boot_ms(self) -> int:
         return int((self.clock() - self._t0) * 1000.0)
 

@@ -27,9 +27,16 @@ SIH_DEFAULT_TRUTH_RATE_HZ = 25.0
 class TruthReceiver:
     """Receives HIL_STATE_QUATERNION into a latest-wins mailbox (``truth``); run it as a task."""
 
-    def __init__(self, config: TruthConfig, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: TruthConfig,
+        clock: Callable[[], float] = time.monotonic,
+        on_truth: Callable[[GroundTruth], None] | None = None,
+    ) -> None:
         self.config = config
         self.clock = clock
+        #: Also called with every sample as it arrives (a consumer that needs each one, not the latest).
+        self.on_truth = on_truth
         self.origin = GeodeticOrigin(
             config.origin.latitude_deg, config.origin.longitude_deg, config.origin.altitude_m
         )
@@ -45,7 +52,10 @@ class TruthReceiver:
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":
                 self.received += 1
-                self.truth.put(ground_truth_from_hil(msg, now, self.origin))
+                truth = ground_truth_from_hil(msg, now, self.origin)
+                self.truth.put(truth)
+                if self.on_truth is not None:
+                    self.on_truth(truth)
             elif name == "COMMAND_ACK" and int(msg.command) == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
                 self._rate_result = px4.CommandResult(int(msg.result))
 
