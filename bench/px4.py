@@ -34,15 +34,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.optimize import linprog
 
 from companion import frames
 from companion.config import Config
-from companion.daemon.clock import MonotonicClock, Ticker, VehicleTimeModel
+from companion.daemon.clock import MonotonicClock, Ticker
 from companion.errors import CompanionError
 from companion.link.base import running
 from companion.link.codec import MavlinkMessage, dialect
 from companion.link.mavlink_link import MavlinkLink
-from companion.link.px4 import OFFBOARD, CommandResult
+from companion.link.px4 import OFFBOARD, CommandResult, set_message_interval_command
 from companion.link.telemetry import GroundTruth
 from companion.link.truth import TruthReceiver
 from companion.metrics import NO_PHASE, PHASE_CODES, FlightRecord, compute_metrics
@@ -72,6 +73,13 @@ BASELINE_PX4_PARAMS = {
     "EKF2_EV_DELAY": "0",  # ms: ODOMETRY is stamped on arrival (no time sync), a few ms after SIH sent it
 }
 SETPOINT_RATE_HZ = 50.0
+#: Streams PX4's onboard link sends by default (~600 messages/s in all) that this client does not read:
+#: stopped, so that parsing them does not delay the vision truth on a loaded machine. Kept: HEARTBEAT,
+#: ATTITUDE (the sim/wall rate), LOCAL_POSITION_NED (EKF2's convergence), EXTENDED_SYS_STATE, COMMAND_ACK.
+UNUSED_STREAMS = (
+    "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ATTITUDE_QUATERNION", "ODOMETRY", "ALTITUDE", "DISTANCE_SENSOR",
+    "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED", "SERVO_OUTPUT_RAW", "VFR_HUD", "GPS_RAW_INT",
+)  # fmt: skip
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position, velocity, acceleration and yaw used, yaw rate ignored.
 TYPE_MASK_PVA_YAW = dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 #: Take-off climb and move to the route's start, as the daemon's executive does (executive defaults).
@@ -128,13 +136,47 @@ def position_target(sample: ReferenceSample, time_boot_ms: int) -> MavlinkMessag
     )
 
 
+def sim_rate(samples: list[tuple[float, float]], bin_s: float = 1.0) -> float:
+    """Return the vehicle clock's rate against the local clock from (vehicle_s, local_s) arrival pairs.
+
+    A message arrives after it was stamped, so ``vehicle - rate * local <= offset`` for every sample, with
+    equality for an undelayed one: the line ``vehicle = offset + rate * local`` lies on the upper convex hull
+    of the samples. It is the supporting line closest to them (a linear programme over the least delayed
+    sample of each ``bin_s``), which a receive backlog that grows and drains does not bend, unlike a
+    least-squares fit over every sample."""
+    a = np.asarray(samples, dtype=np.float64).reshape(-1, 2)
+    if len(a) < 2:
+        return 1.0
+    bins = np.floor((a[:, 1] - a[0, 1]) / bin_s)
+    lead = a[:, 0] - a[:, 1]
+    best = [int(np.flatnonzero(bins == b)[np.argmax(lead[bins == b])]) for b in np.unique(bins)]
+    if len(best) < 3:
+        return 1.0
+    local = a[best, 1] - a[best, 1].mean()
+    vehicle = a[best, 0]
+    # minimise sum(offset + rate * local - vehicle) subject to offset + rate * local >= vehicle
+    result = linprog(
+        c=[len(local), float(local.sum())],
+        A_ub=-np.column_stack([np.ones_like(local), local]),
+        b_ub=-vehicle,
+        bounds=[(None, None), (0.5, 2.0)],
+    )
+    return float(result.x[1]) if result.success else 1.0
+
+
 @dataclass
 class _Active:
-    """The reference being flown, from when (client clock), and whether it is the route (metrics phases)."""
+    """The reference being flown: from when (client clock), at which pace (vehicle s per local s), and
+    whether it is the route (metrics phases)."""
 
     reference: Route | ReferenceSequence
     t0_s: float
+    rate: float
     is_route: bool
+
+    def time_s(self, local_s: float) -> float:
+        """Return the reference's time (the vehicle's seconds since it began) at local time ``local_s``."""
+        return self.rate * (local_s - self.t0_s)
 
 
 @dataclass
@@ -148,7 +190,7 @@ class _Recorder:
         a = self.active
         if a is None:
             return
-        ref = a.reference.sample(truth.t_s - a.t0_s)
+        ref = a.reference.sample(a.time_s(truth.t_s))
         phase = PHASE_CODES[ref.phase] if a.is_route else NO_PHASE
         euler = frames.euler_from_quaternion(truth.attitude_wxyz)
         self.rows.append(
@@ -188,10 +230,13 @@ class _Recorder:
 async def _offboard_flight(
     config: Config, route: Route, recorder: _Recorder, px4: Px4Process
 ) -> tuple[bool, str, float]:
-    """Fly ``route`` with PX4's position controller; return (completed, outcome, PX4 sim/wall rate)."""
+    """Fly ``route`` with PX4's position controller; return (completed, outcome, PX4 sim/wall rate).
+
+    The reference runs on the vehicle's time (SIH's lockstep clock is not wall time), as the daemon's does:
+    its pace is fitted to ATTITUDE.time_boot_ms while EKF2 converges, then held for the flight."""
     clock = MonotonicClock()
-    sim_time = VehicleTimeModel()
-    link = MavlinkLink(config.link, clock.now, time_observer=lambda v: sim_time.add(v, clock.now()))
+    stamps: list[tuple[float, float]] = []
+    link = MavlinkLink(config.link, clock.now, time_observer=lambda v: stamps.append((v, clock.now())))
 
     def on_truth(truth: GroundTruth) -> None:
         link.send_message(odometry_from_truth(truth, int(truth.t_s * 1e6)))  # the link's clock: its timesync
@@ -205,11 +250,17 @@ async def _offboard_flight(
 
     async with running(link, "mavlink"), running(truth_rx, "truth"):
         await link.wait_connected(30.0)
+        ids = [getattr(dialect, f"MAVLINK_MSG_ID_{name}") for name in UNUSED_STREAMS]
+        await asyncio.gather(*(link.set_message_rate(i, 0.0) for i in ids))
+        # SIH's display link also sends HIL_ACTUATOR_CONTROLS at 200 Hz: stop it from the truth socket.
+        stop_actuators = set_message_interval_command(dialect.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, 0.0)
         # EKF2 on the vision truth: wait until PX4's local position agrees with the truth for 2 s.
         agreed_since: float | None = None
         deadline = clock.now() + 60.0
         while True:
             await asyncio.sleep(0.1)
+            if truth_rx.transport.connected:
+                truth_rx.transport.send(truth_rx.codec.pack(stop_actuators.message(1, 1)))
             truth, est = truth_rx.truth.peek(), link.local_position.peek()
             now = clock.now()
             close = (
@@ -225,6 +276,7 @@ async def _offboard_flight(
                 raise CompanionError(
                     f"EKF2 did not converge on the vision truth within 60 s; PX4 said:\n{px4.tail()}"
                 )
+        rate = sim_rate(stamps)
         start = truth_rx.truth.peek()
         assert start is not None
         x0, y0, z0 = (float(x) for x in start.position_m)
@@ -243,6 +295,7 @@ async def _offboard_flight(
         # Stream the hold on the ground first (PX4 accepts OFFBOARD only with a fresh setpoint), then switch.
         hold = takeoff.sample(0.0)
         engaged_at: float | None = None
+        pending: asyncio.Task[CommandResult] | None = None  # in a task: the setpoint stream never waits
         async for tick in ticker:
             send(hold)
             status = link.vehicle_status()
@@ -250,24 +303,17 @@ async def _offboard_flight(
                 break
             if engaged_at is None and tick.index >= int(1.5 * SETPOINT_RATE_HZ):
                 engaged_at = tick.now_s
-            if engaged_at is not None and tick.index % int(SETPOINT_RATE_HZ) == 0:
-                if status.mode != OFFBOARD:
-                    result = await link.request_offboard()
-                else:
-                    result = await link.arm()
-                if result not in (CommandResult.ACCEPTED, CommandResult.IN_PROGRESS):
-                    pass  # retried next second; the deadline below names the failure
-            if engaged_at is not None and tick.now_s - engaged_at > 15.0:
-                return (
-                    False,
-                    f"OFFBOARD + arm not accepted within 15 s (mode {status.mode_name})",
-                    sim_time.rate,
+            if engaged_at is not None and (pending is None or pending.done()):
+                pending = asyncio.create_task(
+                    link.request_offboard() if status.mode != OFFBOARD else link.arm()
                 )
+            if engaged_at is not None and tick.now_s - engaged_at > 15.0:
+                return False, f"OFFBOARD + arm not accepted within 15 s (mode {status.mode_name})", rate
         outcome = ""
         for reference, is_route in ((takeoff, False), (route, True)):
-            recorder.active = _Active(reference, clock.now(), is_route)
+            recorder.active = active = _Active(reference, clock.now(), rate, is_route)
             async for tick in ticker:
-                t = tick.now_s - recorder.active.t0_s
+                t = active.time_s(tick.now_s)
                 send(reference.sample(t))
                 if link.vehicle_status().mode != OFFBOARD:
                     outcome = f"left OFFBOARD (now {link.vehicle_status().mode_name})"
@@ -282,7 +328,7 @@ async def _offboard_flight(
         deadline = clock.now() + 40.0
         while link.vehicle_status().armed and clock.now() < deadline:
             await asyncio.sleep(0.2)
-        return completed, outcome or "route complete", sim_time.rate
+        return completed, outcome or "route complete", rate
 
 
 def fly_px4_position(

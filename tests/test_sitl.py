@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from daemon_harness import ROOT
 
@@ -49,6 +50,11 @@ def test_that_a_complete_build_directory_is_accepted_from_the_flag_or_the_enviro
     root = _fake_build(tmp_path / "build")
     assert Px4Build.locate(root, {}).px4 == root.resolve() / "bin" / "px4"
     assert Px4Build.locate(None, {BUILD_ENV: str(root)}).etc == root.resolve() / "etc"
+
+
+def test_that_a_px4_checkout_is_taken_for_its_sitl_build(tmp_path: Path) -> None:
+    build = _fake_build(tmp_path / "PX4-Autopilot" / "build" / "px4_sitl_default")
+    assert Px4Build.locate(tmp_path / "PX4-Autopilot", {}).root == build.resolve()
 
 
 @pytest.mark.parametrize(
@@ -163,3 +169,21 @@ def test_that_companion_sitl_without_a_build_exits_1_with_one_line(tmp_path: Pat
     assert proc.stderr.strip() == f"companion: error: PX4 build {tmp_path}: bin/px4 is missing " + (
         "(expected a build/px4_sitl_default directory: make px4_sitl_default)"
     )
+
+
+def test_that_the_baseline_paces_its_reference_by_the_vehicle_clock_despite_a_growing_receive_backlog() -> (
+    None
+):
+    from bench.px4 import sim_rate
+
+    rng = np.random.default_rng(3)
+    vehicle_s = np.arange(0.0, 20.0, 0.01)  # ATTITUDE at 100 Hz on a clock running 1.07x wall time
+    local_s = 500.0 + vehicle_s / 1.07
+    # Transport jitter, plus a receiver that falls 40 % behind for 8 s and then catches up.
+    delay = rng.exponential(0.003, len(vehicle_s)) + np.clip(0.4 * (local_s - 505.0), 0.0, None) * (
+        local_s < 513
+    )
+    pairs = list(zip(vehicle_s, local_s + delay, strict=True))
+    assert sim_rate(pairs) == pytest.approx(1.07, abs=0.002)
+    slope = np.polyfit(local_s + delay, vehicle_s, 1)[0]
+    assert abs(slope - 1.07) > 0.05  # what a least-squares fit over every sample would have made of it
