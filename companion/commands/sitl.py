@@ -105,9 +105,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"mission {mission} (law {m.get('law', '?')}) on PX4 SITL (SIH), real time: {result.outcome}")
     print_flight_figures(m, result.log_dir)
     if m:
-        rate = m.get("px4_sim_to_wall_rate")
-        rate_text = "n/a" if rate is None else f"{float(rate):.3f}"
-        print(f"  PX4          sim/wall {rate_text} (speed factor {args.speed_factor:g})")
+        rate = m.get("daemon_clock_rate")
+        rate_text = "n/a (daemon.clock: local)" if rate is None else f"{float(rate):.3f}"
+        print(f"  PX4          speed factor {args.speed_factor:g}; daemon's vehicle clock rate {rate_text}")
         print(f"               ULog {m.get('px4_ulog')}, console {m.get('px4_console')}")
     if args.json and m:
         args.json.write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")

@@ -388,7 +388,8 @@ def run_px4_sitl(
             )
         finally:
             px4_code = px4.stop()
-        sim_rate = daemon.vehicle_clock.model.rate if daemon.vehicle_clock is not None else None
+        # The rate (vehicle s per local s) the daemon's vehicle clock fitted; not a measure of SIH's own.
+        clock_rate = daemon.vehicle_clock.model.rate if daemon.vehicle_clock is not None else None
         path = flight.flight_dir
         extra: dict[str, Any] = {
             "vehicle": "px4-sitl-sih",
@@ -396,7 +397,7 @@ def run_px4_sitl(
             "px4_sim_speed_factor": speed_factor,
             "px4_ready_s": ready_s,
             "px4_exit_code": px4_code,
-            "px4_sim_to_wall_rate": sim_rate,
+            "daemon_clock_rate": clock_rate,
             "start_refusals": len(flight.start_refusals),
             "outcome": flight.outcome,
             "host_loadavg_1m_start": load0,
