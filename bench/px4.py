@@ -443,7 +443,9 @@ def run() -> dict[str, float]:
                 "crosstrack_max_m",
                 "hover_std_m",
             ):
-                figures[f"{tag}_{metric}_median"] = _summary(runs, metric)[0]
+                median = _summary(runs, metric)[0]
+                if math.isfinite(median):  # no figure without a completed flight (and no NaN in the JSON)
+                    figures[f"{tag}_{metric}_median"] = median
             for i, r in enumerate(runs):
                 if not r.get("completed"):
                     print(f"  px4: {label} {key} run {i + 1} failed: {r.get('outcome')}", file=sys.stderr)
