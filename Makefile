@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: sim test bench lint clean
+.PHONY: sim sitl test bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,11 @@ $(STAMP): pyproject.toml
 
 sim: $(STAMP)
 	$(BIN)/companion sim
+
+# companion sitl against a PX4 SITL build you have: make sitl PX4_DIR=~/PX4-Autopilot/build/px4_sitl_default
+# (a PX4-Autopilot checkout works too; without PX4_DIR, $$COMPANION_PX4_BUILD).
+sitl: $(STAMP)
+	$(BIN)/companion sitl $(if $(PX4_DIR),--px4 $(PX4_DIR))
 
 lint: $(STAMP)
 	$(BIN)/ruff check companion tests bench

@@ -1,0 +1,95 @@
+"""Flights on a real PX4 SITL build (SIH quad, headless) through ``companion sitl`` (marker ``px4``).
+
+They need ``COMPANION_PX4_BUILD`` (a PX4-Autopilot ``build/px4_sitl_default`` directory) and PX4 SITL's fixed
+UDP ports (14540, 14580, 19410, 19450, ...): on a shared machine run them in a private network namespace,
+``unshare -n bash -c 'ip link set lo up; pytest -m px4'``. Without a build they are skipped, never passed.
+
+Today the first test fails: no flight of the current daemon has completed route A on PX4 SITL (0 of 22 on
+this project's shared 2-core VM, README "Running against PX4 SITL"), so its bounds could not be set from a
+measured flight. They ask for what the project exists for on this test, at least twice as good as PX4's own
+position controller on vision-quality state (measured with ``python -m bench --only px4``: tracking RMS
+0.215-0.218 m, max 0.34-0.39 m, hover std 25-45 mm at V = 0.4); set them from the figures once it flies.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from daemon_harness import ROOT
+
+from companion.errors import CompanionError
+from companion.flightlog import read_events
+from companion.sim.px4 import BUILD_ENV, Px4Build
+
+pytestmark = [pytest.mark.px4, pytest.mark.slow]
+
+#: Route A (V = 0.4 m/s) on PX4 SITL with the daemon's default law (see the module docstring for why these).
+HOVER_STD_MAX_M = 0.02
+TRACK_RMS_MAX_M = 0.10
+TRACK_MAX_MAX_M = 0.18
+
+
+@pytest.fixture(scope="module")
+def px4_build() -> Px4Build:
+    """Return the PX4 build named by $COMPANION_PX4_BUILD; skip (with the reason) without a usable one."""
+    text = os.environ.get(BUILD_ENV, "")
+    if not text:
+        pytest.skip(f"{BUILD_ENV} is not set: no PX4 SITL build to fly against")
+    try:
+        return Px4Build.locate(text, {})
+    except CompanionError as exc:
+        pytest.skip(f"{BUILD_ENV}={text} is not a usable PX4 SITL build: {exc}")
+
+
+def _fly(
+    build: Px4Build, tmp_path: Path, *extra: str
+) -> tuple[subprocess.CompletedProcess[str], dict[str, Any]]:
+    """Run ``companion sitl`` on route A; return the finished process and its --json figures ({} if none)."""
+    out = tmp_path / "metrics.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "sitl", "--px4", str(build.root), "--log", str(tmp_path),
+         "--json", str(out), "--timeout", "150", "--set", "logging.format=json", *extra],
+        capture_output=True, text=True, cwd=ROOT, timeout=400,
+    )  # fmt: skip
+    return proc, json.loads(out.read_text()) if out.exists() else {}
+
+
+def _why(proc: subprocess.CompletedProcess[str], tmp_path: Path) -> str:
+    """Return what a failed flight said: its summary and the events of its flight log."""
+    events = []
+    for flight in (tmp_path / "flights").glob("*"):
+        events += [str(e.get("event")) for e in read_events(flight / "events.jsonl")]
+    return proc.stdout[-1500:] + proc.stderr[-1500:] + "\nevents:\n" + "\n".join(events)
+
+
+def test_that_the_daemon_flies_route_a_on_px4_sitl_within_the_bounds(
+    px4_build: Px4Build, tmp_path: Path
+) -> None:
+    proc, m = _fly(px4_build, tmp_path)
+    assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
+    assert m["metrics_source"] == "true state"  # SIH's HIL_STATE_QUATERNION, not the estimate
+    assert m["hover_std_m"] <= HOVER_STD_MAX_M
+    assert m["track_rms_m"] <= TRACK_RMS_MAX_M
+    assert m["track_max_m"] <= TRACK_MAX_MAX_M
+    flight = Path(m["px4_console"]).parents[1]
+    assert "Ready for takeoff" in (flight / "px4" / "console.log").read_text(errors="replace")
+    assert Path(m["px4_ulog"]).is_file() and Path(m["px4_ulog"]).parent == flight / "px4"
+    for name in ("flight.csv", "events.jsonl", "xy.png", "errors.png", "metrics.json"):
+        assert (flight / name).exists(), name
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the MAVSDK backend does not fly route A on PX4 SITL (its own issue; 0 of 4 here: 3 ended "
+    "'engaging -> ready: estimator not ready (position sigma > 0.15)' with capture -> setpoint latency "
+    "242-380 ms, 1 took off and landed on 'estimator unhealthy'): README \"Running against PX4 SITL\"",
+)
+def test_that_the_mavsdk_backend_flies_route_a_on_px4_sitl(px4_build: Px4Build, tmp_path: Path) -> None:
+    proc, m = _fly(px4_build, tmp_path, "--set", "link.backend=mavsdk")
+    assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
