@@ -5,6 +5,7 @@ The flights on a real PX4 build are in ``test_px4_sitl.py`` (marker ``px4``).
 
 from __future__ import annotations
 
+import fcntl
 import os
 import socket
 import subprocess
@@ -23,6 +24,7 @@ from companion.sim.px4 import (
     Px4Build,
     check_ports_free,
     instance_lock_holder,
+    lock_holder,
     sitl_config,
     sitl_ports,
     udp_port_holder,
@@ -98,7 +100,13 @@ def test_that_a_taken_port_is_named_with_its_holder() -> None:
     check_ports_free({port: "the test's port"})  # released: free again
 
 
-def test_that_no_px4_holds_an_instance_lock_that_does_not_exist(tmp_path: Path) -> None:
+def test_that_the_holder_of_a_px4_style_instance_lock_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "px4_lock-0"
+    assert lock_holder(path) is None  # no file
+    with path.open("w") as f:
+        assert lock_holder(path) is None  # a file nobody locked (a PX4 that was killed leaves one)
+        fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what PX4's main.cpp does (F_SETLK, F_WRLCK)
+        assert lock_holder(path) == f"pid {os.getpid()}"
     assert instance_lock_holder(987) is None
 
 

@@ -162,23 +162,28 @@ def check_ports_free(ports: Mapping[int, str]) -> None:
                 ) from None
 
 
-def instance_lock_holder(instance: int = 0, proc: Path = Path("/proc")) -> str | None:
+def lock_holder(path: Path, proc: Path = Path("/proc")) -> str | None:
+    """Return "pid N" of the process holding a POSIX lock on ``path`` (from /proc/locks), or None."""
+    try:
+        st = path.stat()
+        locks = (proc / "locks").read_text().splitlines()
+    except OSError:
+        return None
+    # "1: POSIX  ADVISORY  WRITE 1234 fe:01:5678 0 EOF": device major:minor in hex, then the inode
+    file_id = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    for line in locks:
+        fields = line.split()
+        if len(fields) >= 6 and fields[1] == "POSIX" and fields[5] == file_id:
+            return f"pid {fields[4]}"
+    return None
+
+
+def instance_lock_holder(instance: int = 0) -> str | None:
     """Return "pid N" of a PX4 already running as ``instance`` on this machine, or None.
 
     PX4 takes a POSIX lock on /tmp/px4_lock-N and refuses to start a second server for the same instance
     (main.cpp, get_server_running), in any network namespace."""
-    path = Path(f"/tmp/px4_lock-{instance}")
-    try:
-        inode = path.stat().st_ino
-        locks = (proc / "locks").read_text().splitlines()
-    except OSError:
-        return None
-    for line in locks:
-        fields = line.split()
-        # "1: POSIX  ADVISORY  WRITE 1234 fe:01:5678 0 EOF"
-        if len(fields) >= 6 and fields[1] == "POSIX" and fields[5].rsplit(":", 1)[-1] == str(inode):
-            return f"pid {fields[4]}"
-    return None
+    return lock_holder(Path(f"/tmp/px4_lock-{instance}"))
 
 
 class Px4Process:
