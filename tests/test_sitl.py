@@ -22,6 +22,7 @@ from companion.sim.px4 import (
     BUILD_ENV,
     PX4_PORTS,
     Px4Build,
+    Px4Process,
     check_ports_free,
     instance_lock_holder,
     lock_holder,
@@ -195,3 +196,60 @@ def test_that_the_baseline_paces_its_reference_by_the_vehicle_clock_despite_a_gr
     assert sim_rate(pairs) == pytest.approx(1.07, abs=0.002)
     slope = np.polyfit(local_s + delay, vehicle_s, 1)[0]
     assert abs(slope - 1.07) > 0.05  # what a least-squares fit over every sample would have made of it
+
+
+def _script_build(root: Path, body: str) -> Px4Build:
+    """Return a build whose bin/px4 is the shell script ``body`` (a stand-in for PX4's console behaviour)."""
+    _fake_build(root)
+    (root / "bin" / "px4").write_text("#!/bin/sh\n" + body)
+    return Px4Build.locate(root, {})
+
+
+def test_that_px4_exiting_before_it_is_ready_is_reported_with_its_last_output(tmp_path: Path) -> None:
+    build = _script_build(
+        tmp_path / "build", 'echo "ERROR [px4] Startup script returned with return value: 256"\nexit 3\n'
+    )
+    px4 = Px4Process(build, tmp_path / "work")
+    px4.start(tmp_path / "console.log")
+    with pytest.raises(
+        CompanionError, match=r"PX4 exited \(code 3\) before it was ready for takeoff"
+    ) as info:
+        px4.wait_ready(10.0)
+    assert "Startup script returned with return value: 256" in str(info.value)
+    assert px4.stop() == 3
+
+
+def test_that_a_px4_that_never_gets_ready_times_out_with_its_last_output_and_is_stopped(
+    tmp_path: Path,
+) -> None:
+    build = _script_build(
+        tmp_path / "build",
+        'echo "WARN  [health_and_arming_checks] Preflight Fail: ekf2 missing data"\nexec sleep 60\n',
+    )
+    px4 = Px4Process(build, tmp_path / "work")
+    px4.start(tmp_path / "console.log")
+    with pytest.raises(CompanionError, match="PX4 was not ready for takeoff within 1 s") as info:
+        px4.wait_ready(1.0)
+    assert "Preflight Fail: ekf2 missing data" in str(info.value)
+    assert px4.stop(timeout_s=5.0) is not None and not px4.alive()  # SIGINT ends sleep
+
+
+def test_that_a_ready_px4_gets_its_environment_and_arguments_and_its_ulog_path_is_found(
+    tmp_path: Path,
+) -> None:
+    body = (
+        'echo "args $*"\n'
+        'echo "env $PX4_SYS_AUTOSTART $PX4_SIM_MODEL $PX4_SIM_SPEED_FACTOR $PX4_PARAM_COM_RCL_EXCEPT"\n'
+        'echo "INFO  [logger] Opened full log file: ./log/2026-12-17/12_36_34.ulg"\n'
+        'printf "INFO  [commander] \\033[32mReady for takeoff!\\033[0m\\n"\nexec sleep 60\n'
+    )
+    build = _script_build(tmp_path / "build", body)
+    work = tmp_path / "work"
+    px4 = Px4Process(build, work, speed_factor=1.2, params={"COM_RCL_EXCEPT": "4"})
+    px4.start(tmp_path / "console.log")
+    px4.wait_ready(10.0)
+    px4.stop()
+    console = (tmp_path / "console.log").read_text()
+    assert f"args -d -i 0 -w {work} {build.etc}" in console
+    assert "env 10040 sihsim_quadx 1.2 4" in console
+    assert px4.ulog_path == work / "log" / "2026-12-17" / "12_36_34.ulg"

@@ -239,8 +239,8 @@ class Px4Process:
 
     def _read(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None and self.console_path is not None
-        with self.console_path.open("wb") as out:
-            for raw in self.proc.stdout:
+        with self.proc.stdout as pipe, self.console_path.open("wb") as out:
+            for raw in pipe:
                 out.write(raw)
                 out.flush()
                 line = _ANSI_RE.sub("", raw.decode(errors="replace")).rstrip()
