@@ -34,10 +34,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from msgspec.structs import replace
 from scipy.optimize import linprog
 
 from companion import frames
-from companion.config import Config
+from companion.config import DEFAULT_STOP_STREAMS, Config
 from companion.daemon.clock import MonotonicClock, Ticker
 from companion.errors import CompanionError
 from companion.link.base import running
@@ -51,7 +52,15 @@ from companion.missions import load_and_plan
 from companion.planning.reference import ReferenceSample
 from companion.planning.route import Route
 from companion.planning.transfer import ReferenceSequence, TransferReference
-from companion.sim.px4 import Px4Build, Px4Process, check_ports_free, sitl_config, sitl_ports
+from companion.sim.px4 import (
+    CAMERA_TRUTH_RATE_HZ,
+    PX4_TRUTH_REMOTE_PORT,
+    Px4Build,
+    Px4Process,
+    check_ports_free,
+    sitl_config,
+    sitl_ports,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The cases: (label, mission file).
@@ -242,7 +251,11 @@ async def _offboard_flight(
         link.send_message(odometry_from_truth(truth, int(truth.t_s * 1e6)))  # the link's clock: its timesync
         recorder.add(truth)
 
-    truth_rx = TruthReceiver(config.link.truth, clock.now, on_truth)
+    # No camera process here: this client owns SIH's truth port and asks for 100 Hz itself.
+    truth_config = replace(
+        config.link.truth, listen=f"udpin:127.0.0.1:{PX4_TRUTH_REMOTE_PORT}", rate_hz=CAMERA_TRUTH_RATE_HZ
+    )
+    truth_rx = TruthReceiver(truth_config, clock.now, on_truth)
     t_boot = clock.now()
 
     def send(sample: ReferenceSample) -> None:
@@ -342,7 +355,11 @@ def fly_px4_position(
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="bench-px4-") as tmp:
         run_dir = Path(tmp)
-        config = sitl_config(None, [], run_dir=run_dir, log_dir=None, seed=0)
+        # The link stops PX4's streams it does not read on connect; this client reads LOCAL_POSITION_NED.
+        keep = [name for name in DEFAULT_STOP_STREAMS if name != "LOCAL_POSITION_NED"]
+        config = sitl_config(
+            None, [f"link.stop_streams=[{', '.join(keep)}]"], run_dir=run_dir, log_dir=None, seed=0
+        )
         check_ports_free(sitl_ports(config))
         px4 = Px4Process(build, run_dir / "px4", speed_factor=speed_factor, params=BASELINE_PX4_PARAMS)
         px4.start(run_dir / "console.log")

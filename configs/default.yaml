@@ -14,8 +14,9 @@ vehicle:                      # the model of eq. 1-2 that the controller and the
     delay_s: 0.0                          # pure delay before the loop reacts, s (PX4 SIH: ~0.05)
 
 camera:                       # where frames come from (companion.vision.camera)
-  source: synthetic           # synthetic (the simulator renders the markers) | v4l2 | gstreamer | file | folder | picamera2
+  source: ipc                 # ipc (frames streamed by a camera process on `socket`: companion camera-sim, or your own) | v4l2 | gstreamer | file | folder | picamera2
   device: "0"                 # v4l2: index or /dev/videoN; gstreamer: pipeline ending in appsink; file: video path; folder: directory or glob of images
+  socket: /run/companion/camera.sock   # ipc: the camera process's Unix socket (protocol: companion/vision/ipc.py)
   width_px: 640               # requested (and calibrated) image width, px; a V4L2 device that delivers another size is refused
   height_px: 480              # image height, px
   fps: 30.0                   # requested frame rate, Hz (the synthetic camera renders at this rate)
@@ -28,7 +29,7 @@ camera:                       # where frames come from (companion.vision.camera)
     cx_px: 319.5              # principal point, px (pixel centres at integers: 319.5 is the centre of 640)
     cy_px: 239.5
     distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]])
-  synthetic:                  # the simulator's camera (companion.sim.camera); levels are fractions of full scale
+  synthetic:                  # the simulator's camera (companion camera-sim renders with these); levels are fractions of full scale
     noise_sigma: 1.0          # Gaussian pixel noise, grey levels (0-255)
     blur_sigma_px: 0.0        # Gaussian blur, px (lens + motion); 0 = none
     background: 0.45          # background reflectance
@@ -95,6 +96,9 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
   gate_sigma: 3.5             # Mahalanobis gate, paper's sigma units: chi-square quantile of the same tail (17.8 for 3-D)
   attitude_reset_after: 3     # after this many attitude samples in a row refused by the gate, fuse the next ungated with the
                               #   attitude covariance opened (setpoints lost on the link make the model lose the vehicle); 0: never
+  position_reset_after: 5     # after this many camera fixes in a row refused by the gate that agree on a constant-velocity line,
+                              #   restart position and velocity from that line (the prediction missed real motion); 0: never
+  zero_velocity_sigma_m_s: 0.05  # zero-velocity update while PX4 reports the vehicle landed and we are not taking off, m/s; 0: off
   history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
   max_predict_step_s: 0.02    # longest single prediction step, s
 
@@ -122,6 +126,7 @@ control:
     process_noise_per_s: 1.296e-05   # random-walk variance growth per s (PX4 HTE_HT_NOISE = 0.0036, squared)
     accel_noise_m_s2: 0.5            # vertical acceleration measurement noise, m/s^2
     gate_sigma: 3.0                  # innovations beyond this many sigma are ignored
+    min_height_m: 0.5                # learn only this far above the take-off point, m (PX4 waits for 1 m; on the ground the legs carry the weight)
 
 executive:                    # the mission state machine (companion/executive.py)
   engage: pilot               # pilot: the pilot switches PX4 to OFFBOARD while setpoints stream | auto: arm + OFFBOARD + take off
@@ -138,7 +143,9 @@ executive:                    # the mission state machine (companion/executive.p
   max_fix_age_s: 2.5          # failsafe when the last camera fix is older, s (shorter gaps are flown on prediction)
   max_position_sigma_m: 0.15  # the estimate is unfit to fly on beyond this position sigma (largest axis), m
   max_consecutive_rejections: 10   # ... or after this many camera fixes in a row refused by the gate
+  max_attitude_age_s: 0.5     # ... or when the newest autopilot attitude fused is older than this (stale telemetry), s
   sigma_grace_s: 0.3          # the position sigma must stay above max_position_sigma_m this long before it counts, s
+  lift_off_height_m: 0.1      # taking off, the vehicle counts as in the air (tilt commanded, disturbance restarted) this far above its ground, m
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m
   land_confirm_timeout_s: 5.0 # if PX4 does not confirm LAND within this, stop streaming, s
@@ -159,6 +166,29 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
   imu_rate_hz: 50.0           # HIGHRES_IMU rate requested on connect, Hz (0: leave PX4's rate)
   setpoint_timeout_s: 0.3     # watchdog: no setpoint from the controller for this long in OFFBOARD -> stall_action, s (0: off)
   stall_action: land          # land: command AUTO.LAND (and stop MAVSDK's re-sending) | none: rely on PX4's COM_OF_LOSS_T
+  stop_streams:               # PX4 onboard streams the daemon never reads: stopped on connect (SET_MESSAGE_INTERVAL -1); [] keeps PX4's
+    - ATTITUDE_QUATERNION     #   (never the attitude_message in use; ATTITUDE, HIGHRES_IMU, HEARTBEAT, EXTENDED_SYS_STATE, SYS_STATUS, TIMESYNC cannot be listed)
+    - LOCAL_POSITION_NED
+    - ODOMETRY
+    - GLOBAL_POSITION_INT
+    - ALTITUDE
+    - ATTITUDE_TARGET
+    - POSITION_TARGET_LOCAL_NED
+    - POSITION_TARGET_GLOBAL_INT
+    - NAV_CONTROLLER_OUTPUT
+    - RC_CHANNELS
+    - SERVO_OUTPUT_RAW
+    - VFR_HUD
+    - WIND_COV
+    - DISTANCE_SENSOR
+    - OPTICAL_FLOW_RAD
+    - GIMBAL_DEVICE_SET_ATTITUDE
+    - ORBIT_EXECUTION_STATUS
+    - RAW_RPM
+    - DEBUG
+    - DEBUG_VECT
+    - DEBUG_FLOAT_ARRAY
+    - NAMED_VALUE_FLOAT
   signing:                    # MAVLink 2 message signing: sign outgoing, refuse unsigned incoming
     key_file: ""              # file holding the 32-byte key (raw or 64 hex chars), mode 600; empty: signing off
     link_id: 0                # signing link id (0-255)

@@ -119,17 +119,21 @@ def test_that_the_sitl_config_is_configs_sitl_yaml_with_the_run_dir_and_the_user
     assert config.vehicle.mass_kg == 1.0
     assert config.daemon.control_socket == str(tmp_path / "control.sock")
     assert config.daemon.log_dir == str(tmp_path / "logs")
+    assert config.camera.socket == str(tmp_path / "camera.sock")
     assert config.camera.synthetic.seed == 7
     assert config.control.law == "paper"
     ports = sitl_ports(config)
-    assert set(PX4_PORTS) <= set(ports) and {14540, 19410} <= set(ports)
+    # PX4's, the daemon's link, the camera's SIH truth port and the daemon's truth relay (configs/sitl.yaml)
+    assert set(PX4_PORTS) <= set(ports) and {14540, 19410, 19411} <= set(ports)
 
 
 def test_that_a_link_px4_never_sends_to_is_refused_naming_the_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"link\.connection: .*14540.*udpin:127\.0\.0\.1:14541"):
         sitl_config(None, ["link.connection=udpin:127.0.0.1:14541"], run_dir=tmp_path, log_dir=None, seed=0)
-    with pytest.raises(ConfigError, match=r"link\.truth\.listen: "):
-        sitl_config(None, ["link.truth.listen=udpin:127.0.0.1:19411"], run_dir=tmp_path, log_dir=None, seed=0)
+    with pytest.raises(
+        ConfigError, match=r"link\.truth\.listen: the camera process owns SIH's truth port 19410"
+    ):
+        sitl_config(None, ["link.truth.listen=udpin:127.0.0.1:19410"], run_dir=tmp_path, log_dir=None, seed=0)
 
 
 def test_that_px4_parameters_are_parsed_and_a_malformed_one_is_refused() -> None:

@@ -20,6 +20,8 @@ from companion.link.telemetry import GeodeticOrigin, GroundTruth, ground_truth_f
 from companion.link.transport import parse_connection
 from companion.link.udp import UdpTransport
 
+#: Only the newest truth sample of a batch is decoded (the camera renders from the newest anyway).
+_LATEST_ONLY = frozenset({dialect.MAVLINK_MSG_ID_HIL_STATE_QUATERNION})
 #: The rate SIH's display link streams HIL_STATE_QUATERNION at without a request, Hz.
 SIH_DEFAULT_TRUTH_RATE_HZ = 25.0
 
@@ -35,20 +37,43 @@ class TruthReceiver:
     ) -> None:
         self.config = config
         self.clock = clock
-        #: Also called with every sample as it arrives (a consumer that needs each one, not the latest).
+        #: Also called with each sample decoded (the newest of every batch received): for a consumer that
+        #: needs them as they come, not the latest when it looks.
         self.on_truth = on_truth
         self.origin = GeodeticOrigin(
             config.origin.latitude_deg, config.origin.longitude_deg, config.origin.altitude_m
         )
         self.transport = UdpTransport(parse_connection(config.listen))
-        self.codec = MavlinkCodec(255, 0)
+        # SIH's display link also sends HIL_ACTUATOR_CONTROLS (and more): only these two are decoded.
+        self.codec = MavlinkCodec(
+            255,
+            0,
+            wanted=frozenset(
+                {dialect.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, dialect.MAVLINK_MSG_ID_COMMAND_ACK}
+            ),
+        )
         self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
         self.received = 0
         self._rate_result: px4.CommandResult | None = None
+        #: Thread CPU time spent receiving, s.
+        self.receive_cpu_s = 0.0
+        #: Called with every raw datagram received (the camera process relays them to the daemon).
+        self.on_datagram: Callable[[bytes], None] | None = None
 
     def _on_bytes(self, data: bytes) -> None:
+        self._on_batch([data])
+
+    def _on_batch(self, datagrams: list[bytes]) -> None:
+        cpu0 = time.thread_time()
+        self._receive(datagrams)
+        self.receive_cpu_s += time.thread_time() - cpu0
+
+    def _receive(self, datagrams: list[bytes]) -> None:
         now = self.clock()
-        for msg in self.codec.feed(data, datagram=True):
+        if self.on_datagram is not None:
+            for data in datagrams:
+                self.on_datagram(data)
+        for msg in self.codec.feed_latest(datagrams, _LATEST_ONLY):
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":
                 self.received += 1
@@ -66,7 +91,7 @@ class TruthReceiver:
 
     async def run(self) -> None:
         """Listen until cancelled; request ``rate_hz`` (re-sent each second until acknowledged)."""
-        await self.transport.open(self._on_bytes)
+        await self.transport.open(self._on_bytes, self._on_batch)
         want_rate = self.config.rate_hz > 0 and self.config.rate_hz != SIH_DEFAULT_TRUTH_RATE_HZ
         try:
             while True:

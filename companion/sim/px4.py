@@ -4,9 +4,11 @@
    PX4 and the daemon bind are free (naming the holder of a taken one);
 2. starts PX4 with the SIH quad (airframe 10040) in a fresh temporary working directory, exactly as
    PX4's docs run it headless, and waits for "Ready for takeoff";
-3. runs the daemon in this process with ``configs/sitl.yaml`` (link on 14540, SIH's HIL_STATE_QUATERNION
-   truth on 19410 feeding the synthetic camera and the figures) and operates it as ``companion sim`` does
-   (:mod:`companion.sim.session`): upload, start, follow to the landing;
+3. starts ``companion camera-sim`` on SIH's HIL_STATE_QUATERNION truth (19410; it renders the marker the
+   real detector has to find and relays the truth to the daemon's ``link.truth.listen`` for the figures),
+   runs the daemon in this process with ``configs/sitl.yaml`` (link on 14540, frames from the camera's
+   socket) and operates it as ``companion sim`` does (:mod:`companion.sim.session`): upload, start, follow
+   to the landing;
 4. stops PX4 (SIGINT, then SIGKILL after a timeout), keeps its console output and its ULog in the flight
    directory, and writes the report.
 
@@ -17,6 +19,7 @@ PX4 facts used here are from PX4 v1.16's source: ``ROMFS/px4fmu_common/init.d-po
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
@@ -39,9 +42,11 @@ from companion.daemon.app import Daemon
 from companion.errors import CompanionError, ConfigError
 from companion.link.transport import parse_connection
 from companion.missions import load_and_plan
+from companion.sim.realtime import CameraProcess
 from companion.sim.session import Progress, SimResult, fly, write_report
 
 ROOT = Path(__file__).resolve().parents[2]
+SITL_YAML = ROOT / "configs" / "sitl.yaml"
 #: Environment variable naming the PX4 build directory (``.../PX4-Autopilot/build/px4_sitl_default``).
 BUILD_ENV = "COMPANION_PX4_BUILD"
 #: PX4's SIH quadrotor X airframe (``etc/init.d-posix/airframes/10040_sihsim_quadx``).
@@ -56,9 +61,11 @@ PX4_PORTS: Mapping[int, str] = {
     13030: "PX4's gimbal link",
     19450: "PX4's SIH display link (truth)",
 }
-#: Where PX4 SITL instance 0 sends its API link and SIH's HIL_STATE_QUATERNION truth.
+#: Where PX4 SITL instance 0 sends its API link and SIH's HIL_STATE_QUATERNION truth (the camera's port).
 PX4_API_REMOTE_PORT = 14540
 PX4_TRUTH_REMOTE_PORT = 19410
+#: The truth rate the camera process asks SIH for, Hz (SIH sends 25 Hz unless asked; up to ~100 Hz).
+CAMERA_TRUTH_RATE_HZ = 100.0
 _READY_TEXT = "Ready for takeoff"
 _BOOTED_TEXT = "Startup script returned successfully"
 _ULOG_RE = re.compile(r"Opened full log file: (\S+\.ulg)")
@@ -302,18 +309,11 @@ def sitl_config(
     config_path: Path | None, overrides: Sequence[str], *, run_dir: Path, log_dir: Path | None, seed: int
 ) -> Config:
     """Return the daemon's config for a SITL flight: ``configs/sitl.yaml`` (or ``config_path``), the control
-    socket and state in ``run_dir``, the camera seed, then the user's ``--set``."""
-    path = config_path or ROOT / "configs" / "sitl.yaml"
+    socket, the camera socket and the state in ``run_dir``, the camera seed, then the user's ``--set``."""
+    path = config_path or SITL_YAML
     if not path.exists():
         raise ConfigError(f"{path}: no such config file (give --config FILE, a copy of configs/sitl.yaml)")
-    runtime = [
-        f"daemon.control_socket={run_dir / 'control.sock'}",
-        f"daemon.state_dir={run_dir / 'state'}",
-        f"camera.synthetic.seed={seed}",
-    ]
-    if log_dir is not None:
-        runtime.append(f"daemon.log_dir={log_dir}")
-    config = load_config(path, [*runtime, *overrides])
+    config = load_config(path, [*sitl_runtime(run_dir, log_dir, seed), *overrides])
     link = parse_connection(config.link.connection)
     if link.kind != "udpin" or link.port != PX4_API_REMOTE_PORT:
         raise ConfigError(
@@ -322,20 +322,36 @@ def sitl_config(
         )
     if config.link.truth.enabled:
         truth = parse_connection(config.link.truth.listen)
-        if truth.kind != "udpin" or truth.port != PX4_TRUTH_REMOTE_PORT:
+        if truth.kind != "udpin" or truth.port == PX4_TRUTH_REMOTE_PORT:
             raise ConfigError(
-                f"link.truth.listen: SIH sends its truth to UDP {PX4_TRUTH_REMOTE_PORT}: expected "
-                f"udpin:127.0.0.1:{PX4_TRUTH_REMOTE_PORT}, got {config.link.truth.listen!r}"
+                f"link.truth.listen: the camera process owns SIH's truth port {PX4_TRUTH_REMOTE_PORT} and "
+                "relays the truth to the daemon: expected udpin:127.0.0.1:PORT with another port "
+                f"(configs/sitl.yaml: 19411), got {config.link.truth.listen!r}"
             )
     return config
 
 
+def sitl_runtime(run_dir: Path, log_dir: Path | None, seed: int) -> list[str]:
+    """Return the ``--set`` assignments a SITL flight adds before the user's (sockets and state in
+    ``run_dir``, flight logs in ``log_dir``, the synthetic camera's seed)."""
+    runtime = [
+        f"daemon.control_socket={run_dir / 'control.sock'}",
+        f"daemon.state_dir={run_dir / 'state'}",
+        f"camera.socket={run_dir / 'camera.sock'}",
+        f"camera.synthetic.seed={seed}",
+    ]
+    if log_dir is not None:
+        runtime.append(f"daemon.log_dir={log_dir}")
+    return runtime
+
+
 def sitl_ports(config: Config) -> dict[int, str]:
-    """Return every UDP port a SITL flight binds (PX4's and the daemon's) with what it is for."""
+    """Return every UDP port a SITL flight binds (PX4's, the camera's, the daemon's) with what it is for."""
     ports = dict(PX4_PORTS)
     ports[PX4_API_REMOTE_PORT] = "companion's link to PX4 (link.connection)"
+    ports[PX4_TRUTH_REMOTE_PORT] = "companion camera-sim's SIH truth receiver"
     if config.link.truth.enabled:
-        ports[PX4_TRUTH_REMOTE_PORT] = "companion's SIH truth receiver (link.truth.listen)"
+        ports[parse_connection(config.link.truth.listen).port] = "companion's truth relay (link.truth.listen)"
     return ports
 
 
@@ -379,19 +395,30 @@ def run_px4_sitl(
         check_ports_free(sitl_ports(config))
         px4 = Px4Process(build, run_dir / "px4", speed_factor=speed_factor, params=px4_params)
         console = run_dir / "px4-console.log"
+        forward = parse_connection(config.link.truth.listen).port if config.link.truth.enabled else None
+        camera = CameraProcess(
+            config_path or SITL_YAML,
+            [*sitl_runtime(run_dir, None, seed), *overrides],
+            Path(config.camera.socket),
+            PX4_TRUTH_REMOTE_PORT,
+            forward,
+            CAMERA_TRUTH_RATE_HZ,
+        )
         px4.start(console)
         try:
             ready_s = px4.wait_ready(ready_timeout_s)
+            camera.start(run_dir / "camera-sim.log")
             daemon = Daemon(config, scenario=mission_path.stem)
             flight = fly(
                 daemon,
                 mission_path,
-                px4,
+                (px4, camera),
                 timeout_s=timeout_s,
                 ready_timeout_s=ready_timeout_s,
                 progress=progress,
             )
         finally:
+            camera.stop()
             px4_code = px4.stop()
         # The rate (vehicle s per local s) the daemon's vehicle clock fitted; not a measure of SIH's own.
         clock_rate = daemon.vehicle_clock.model.rate if daemon.vehicle_clock is not None else None
@@ -419,6 +446,8 @@ def run_px4_sitl(
             keep.mkdir(exist_ok=True)
             shutil.copyfile(console, keep / "console.log")
             extra["px4_console"] = str(keep / "console.log")
+            with contextlib.suppress(OSError):
+                shutil.copyfile(run_dir / "camera-sim.log", path / "camera-sim.log")
             if px4.ulog_path is not None and px4.ulog_path.exists():
                 ulog = keep / px4.ulog_path.name
                 shutil.move(px4.ulog_path, ulog)

@@ -18,7 +18,7 @@ import json
 import math
 import signal
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -39,8 +39,8 @@ FLYING_STATES = frozenset({"engaging", "takeoff", "route", "landing", "failsafe"
 _NORMAL_TRANSITIONS = frozenset({("engaging", "takeoff"), ("takeoff", "route")})
 
 
-class Vehicle(Protocol):
-    """The vehicle process a flight depends on (the embedded simulated vehicle, PX4 SITL)."""
+class Peer(Protocol):
+    """A process a flight depends on (the embedded simulated vehicle, PX4 SITL, the camera process)."""
 
     #: How messages name it ("the simulated vehicle", "PX4").
     name: str
@@ -86,11 +86,16 @@ def ending_transition(events: Iterable[Mapping[str, Any]]) -> str | None:
     return None
 
 
+def _exited(peers: Sequence[Peer]) -> str | None:
+    """Return the name of the first of ``peers`` that no longer runs, or None."""
+    return next((p.name for p in peers if not p.alive()), None)
+
+
 async def operate(
     socket_path: Path,
     mission_text: str,
     mission_name: str,
-    vehicle: Vehicle,
+    peers: Sequence[Peer],
     *,
     timeout_s: float,
     ready_timeout_s: float = 30.0,
@@ -121,8 +126,8 @@ async def operate(
             if reply.get("ok"):
                 break
             refusals.append(str(reply.get("error")))
-        if not vehicle.alive():
-            raise CompanionError(f"{vehicle.name} exited before the flight started")
+        if (gone := _exited(peers)) is not None:
+            raise CompanionError(f"{gone} exited before the flight started")
         if time.monotonic() - t0 > ready_timeout_s:
             last = f"; start refused {len(refusals)} times, last: {refusals[-1]}" if refusals else ""
             raise CompanionError(
@@ -151,8 +156,8 @@ async def operate(
             if outcome == ROUTE_COMPLETE:
                 return ended(outcome, completed=True)
             return ended(outcome or f"{state}: {status.get('reason')}")
-        if not vehicle.alive():
-            return ended(f"{vehicle.name} exited during the flight")
+        if (gone := _exited(peers)) is not None:
+            return ended(f"{gone} exited during the flight")
         if time.monotonic() - started > timeout_s:
             await call({"cmd": "land"})
             return ended(f"timeout after {timeout_s:.0f} s")
@@ -161,13 +166,14 @@ async def operate(
 def fly(
     daemon: Daemon,
     mission_path: Path,
-    vehicle: Vehicle,
+    peers: Sequence[Peer],
     *,
     timeout_s: float,
     ready_timeout_s: float = 30.0,
     progress: Progress | None = None,
 ) -> FlightOutcome:
-    """Run ``daemon`` in this process and fly ``mission_path`` with it; return how the flight ended.
+    """Run ``daemon`` in this process and fly ``mission_path`` with it; return how the flight ended (early,
+    naming it, when one of ``peers`` exits).
 
     SIGINT/SIGTERM ask the daemon to stop (it lands first when airborne); the daemon is stopped at the end.
     """
@@ -187,7 +193,7 @@ def fly(
                 socket_path,
                 mission_text,
                 mission_path.name,
-                vehicle,
+                peers,
                 timeout_s=timeout_s,
                 ready_timeout_s=ready_timeout_s,
                 progress=progress,
