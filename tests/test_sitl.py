@@ -26,6 +26,7 @@ from companion.sim.px4 import (
     check_ports_free,
     instance_lock_holder,
     lock_holder,
+    process_cpu_s,
     sitl_config,
     sitl_ports,
     udp_port_holder,
@@ -252,7 +253,10 @@ def test_that_a_ready_px4_gets_its_environment_and_arguments_and_its_ulog_path_i
     px4 = Px4Process(build, work, speed_factor=1.2, params={"COM_RCL_EXCEPT": "4"})
     px4.start(tmp_path / "console.log")
     px4.wait_ready(10.0)
+    cpu_s = process_cpu_s(px4.proc)
+    assert cpu_s is not None and 0.0 <= cpu_s < 5.0  # a shell that printed four lines and sleeps
     px4.stop()
+    assert process_cpu_s(px4.proc) is None  # gone
     console = (tmp_path / "console.log").read_text()
     assert f"args -d -i 0 -w {work} {build.etc}" in console
     assert "env 10040 sihsim_quadx 1.2 4" in console

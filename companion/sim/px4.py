@@ -360,6 +360,18 @@ def _cpu_s(usage: resource.struct_rusage) -> float:
     return float(usage.ru_utime + usage.ru_stime)
 
 
+def process_cpu_s(proc: subprocess.Popen[bytes] | None) -> float | None:
+    """Return the user + system CPU seconds a running child has used so far (/proc/PID/stat), or None."""
+    if proc is None or proc.poll() is not None:
+        return None
+    try:
+        stat = Path(f"/proc/{proc.pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after "pid (comm)": state is field 3, utime 14, stime 15
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_px4_sitl(
     build: Px4Build,
     *,
@@ -418,6 +430,7 @@ def run_px4_sitl(
                 progress=progress,
             )
         finally:
+            camera_cpu_s, px4_cpu_s = process_cpu_s(camera.proc), process_cpu_s(px4.proc)
             camera.stop()
             px4_code = px4.stop()
         # The rate (vehicle s per local s) the daemon's vehicle clock fitted; not a measure of SIH's own.
@@ -435,7 +448,8 @@ def run_px4_sitl(
             "host_loadavg_1m_start": load0,
             "host_loadavg_1m_end": os.getloadavg()[0],
             "companion_cpu_s": _cpu_s(resource.getrusage(resource.RUSAGE_SELF)) - _cpu_s(cpu0),
-            "px4_cpu_s": _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN)),
+            "px4_cpu_s": px4_cpu_s,
+            "camera_cpu_s": camera_cpu_s,
             "wall_s": time.monotonic() - wall0,
         }
         if path is None:
