@@ -355,6 +355,20 @@ def sitl_ports(config: Config) -> dict[int, str]:
     return ports
 
 
+def wait_for_socket(path: Path, camera: CameraProcess, log: Path, timeout_s: float) -> None:
+    """Return once the camera process serves frames on ``path``; CompanionError with its output otherwise.
+
+    The daemon's ipc camera retries its connection for 10 s and then gives up for good; on a loaded host the
+    camera process (Python, numpy, cv2) took longer than that to start."""
+    t0 = time.monotonic()
+    while not path.exists():
+        if not camera.alive() or time.monotonic() - t0 > timeout_s:
+            said = log.read_text(errors="replace")[-2000:] if log.exists() else ""
+            what = "exited" if not camera.alive() else f"did not open {path} within {timeout_s:.0f} s"
+            raise CompanionError(f"the camera process (companion camera-sim) {what}; it said:\n{said}")
+        time.sleep(0.05)
+
+
 def _cpu_s(usage: resource.struct_rusage) -> float:
     """Return the user + system CPU seconds of a resource usage record."""
     return float(usage.ru_utime + usage.ru_stime)
@@ -420,6 +434,7 @@ def run_px4_sitl(
         try:
             ready_s = px4.wait_ready(ready_timeout_s)
             camera.start(run_dir / "camera-sim.log")
+            wait_for_socket(Path(config.camera.socket), camera, run_dir / "camera-sim.log", ready_timeout_s)
             daemon = Daemon(config, scenario=mission_path.stem)
             flight = fly(
                 daemon,
