@@ -130,9 +130,11 @@ async def operate(
             raise CompanionError(f"{gone} exited before the flight started")
         if time.monotonic() - t0 > ready_timeout_s:
             last = f"; start refused {len(refusals)} times, last: {refusals[-1]}" if refusals else ""
+            problem = (status.get("estimator") or {}).get("problem")
+            why = f"; estimator: {problem}" if problem else ""
             raise CompanionError(
                 f"not ready to fly within {ready_timeout_s:.0f} s "
-                f"(state {status.get('state')}: {status.get('reason')}){last}"
+                f"(state {status.get('state')}: {status.get('reason')}{why}){last}"
             )
         await asyncio.sleep(0.1)
     flight_dir: str | None = None
