@@ -4,11 +4,13 @@ They need ``COMPANION_PX4_BUILD`` (a PX4-Autopilot ``build/px4_sitl_default`` di
 UDP ports (14540, 14580, 19410, 19450, ...): on a shared machine run them in a private network namespace,
 ``unshare -n bash -c 'ip link set lo up; pytest -m px4'``. Without a build they are skipped, never passed.
 
-Today the first test fails: no flight of the current daemon has completed route A on PX4 SITL (0 of 22 on
-this project's shared 2-core VM, README "Running against PX4 SITL"), so its bounds could not be set from a
-measured flight. They ask for what the project exists for on this test, at least twice as good as PX4's own
-position controller on vision-quality state (measured with ``python -m bench --only px4``: tracking RMS
-0.215-0.218 m, max 0.34-0.39 m, hover std 25-45 mm at V = 0.4); set them from the figures once it flies.
+Today the first test fails: no flight of the daemon has completed route A on PX4 SITL on this project's
+shared 2-core VM (0 of 18 with main as of e832df7, host load 5-12: its CPU-starvation failsafe or a stale
+autopilot attitude; README "Running against PX4 SITL"), so its bounds could not be set from a measured
+flight. They ask for what the project exists for on this test, about twice as good as PX4's own position
+controller on vision-quality state (``python -m bench --only px4``, 4 flights at V = 0.4: tracking RMS
+190-265 mm, median 217; max 320-452 mm, median 365; hover std 25-45 mm, median 35). Set them from the
+daemon's figures once it flies.
 """
 
 from __future__ import annotations
@@ -86,9 +88,9 @@ def test_that_the_daemon_flies_route_a_on_px4_sitl_within_the_bounds(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="the MAVSDK backend does not fly route A on PX4 SITL (its own issue; 0 of 4 here: 3 ended "
-    "'engaging -> ready: estimator not ready (position sigma > 0.15)' with capture -> setpoint latency "
-    "242-380 ms, 1 took off and landed on 'estimator unhealthy'): README \"Running against PX4 SITL\"",
+    reason="the MAVSDK backend does not complete route A on PX4 SITL yet (its own issue; here 0 of 4: it "
+    "engages OFFBOARD and takes off, then lands on the daemon's CPU-starvation failsafe): README "
+    '"Running against PX4 SITL"',
 )
 def test_that_the_mavsdk_backend_flies_route_a_on_px4_sitl(px4_build: Px4Build, tmp_path: Path) -> None:
     proc, m = _fly(px4_build, tmp_path, "--set", "link.backend=mavsdk")
