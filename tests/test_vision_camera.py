@@ -193,11 +193,39 @@ def test_that_sources_that_cannot_open_raise_a_vision_error(overrides: list[str]
         open_source(load_config(overrides=overrides), FakeClock())
 
 
-def test_that_an_ipc_camera_without_its_process_raises_a_vision_error_when_first_read(tmp_path: Path) -> None:
-    source = open_source(load_config(overrides=[f"camera.socket={tmp_path / 'none.sock'}"]), FakeClock())
-    source._timeout_s = 0.1  # type: ignore[attr-defined]
-    with pytest.raises(VisionError, match="no camera process"):
-        source.read()
+def test_that_the_daemons_ipc_camera_waits_for_its_process_and_for_it_again_after_a_restart(
+    tmp_path: Path,
+) -> None:
+    import socket
+    import time
+
+    from companion.vision.ipc import IpcFrameSource, encode_frame
+
+    path = tmp_path / "cam.sock"
+    source = open_source(load_config(overrides=[f"camera.socket={path}"]), FakeClock())
+    assert isinstance(source, IpcFrameSource)
+    got: list[int] = []
+    reader = threading.Thread(target=lambda: got.extend(f.seq for f in iter(source.read, None)), daemon=True)
+    reader.start()
+    time.sleep(0.3)  # no camera process yet: the source waits, it does not end the stream
+    assert reader.is_alive() and got == []
+    image = np.zeros((16, 16), dtype=np.uint8)
+    for run, seqs in enumerate(([1, 2], [3])):  # the camera process starts, stops, and starts again
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as listener:
+            listener.bind(str(path))
+            listener.listen(1)
+            conn, _ = listener.accept()
+            for seq in seqs:
+                conn.sendall(encode_frame(image, seq, time.monotonic_ns()))
+            deadline = time.monotonic() + 5.0
+            while len(got) < (2 if run == 0 else 3) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            conn.close()
+        path.unlink()
+    assert got == [1, 2, 3] and source.connections >= 2
+    source.close()
+    reader.join(2.0)
+    assert not reader.is_alive()
 
 
 def test_that_picamera2_is_an_optional_import() -> None:

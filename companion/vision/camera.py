@@ -243,7 +243,8 @@ def open_source(config: Config, clock: Clock) -> FrameSource:
         return ImageFolderSource(camera.device, clock)
     if camera.source == "picamera2":
         return PiCameraSource(camera, clock)
-    return IpcFrameSource(camera.socket, clock)
+    # The camera process may start after the daemon, or restart: wait for it, for ever.
+    return IpcFrameSource(camera.socket, clock, connect_timeout_s=None, reconnect=True)
 
 
 # --- capture thread and latest-wins mailbox ---------------------------------------------------------

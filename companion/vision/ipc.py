@@ -118,9 +118,11 @@ def encode_frame(
 class IpcFrameSource:
     """A FrameSource reading the frames a camera process streams on a Unix socket (see the module docs).
 
-    ``read`` (in the capture thread) connects on first use, retrying for ``connect_timeout_s`` — the camera
-    process may start after the daemon — and then blocks for the next frame; a camera that closes the
-    stream ends it (None). The capture time becomes ``t_s`` on the injected clock: ``clock()`` minus how long
+    ``read`` (in the capture thread) connects on first use — the camera process may start after the daemon,
+    so it retries, for ``connect_timeout_s`` (None: for ever) — and then blocks for the next frame. A camera
+    process that closes the stream ends it (None), unless ``reconnect``: then it is waited for again, as a
+    restarted camera process comes back (the daemon's choice: no frames meanwhile, which its failsafes
+    see as a camera gap). The capture time becomes ``t_s`` on the injected clock: ``clock()`` minus how long
     ago, on CLOCK_MONOTONIC, the frame was captured.
     """
 
@@ -129,13 +131,17 @@ class IpcFrameSource:
         path: str | Path,
         clock: Clock,
         *,
-        connect_timeout_s: float = 10.0,
+        connect_timeout_s: float | None = 10.0,
+        reconnect: bool = False,
         monotonic_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.path = str(path)
         self._clock = clock
         self._mono_ns = monotonic_ns
         self._timeout_s = connect_timeout_s
+        self._reconnect = reconnect
+        #: Times the stream was (re)connected.
+        self.connections = 0
         self._sock: socket.socket | None = None
         self._closed = False
         self._last: FrameHeader | None = None
@@ -144,7 +150,7 @@ class IpcFrameSource:
         self.bytes_in = 0
 
     def _connect(self) -> socket.socket:
-        deadline = time.monotonic() + self._timeout_s
+        deadline = math.inf if self._timeout_s is None else time.monotonic() + self._timeout_s
         last_error = ""
         while not self._closed:
             sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -161,6 +167,7 @@ class IpcFrameSource:
                 time.sleep(0.05)
                 continue
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self.connections += 1
             return sock
         raise VisionError("camera ipc: closed")
 
@@ -176,9 +183,22 @@ class IpcFrameSource:
         return buf
 
     def read(self) -> Frame | None:
-        """Return the next frame, or None once the camera process has closed the stream."""
-        if self._closed:
-            return None
+        """Return the next frame, or None once the camera process has closed the stream (and no
+        ``reconnect``) or this source was closed."""
+        while not self._closed:
+            frame = self._read_one()
+            if frame is not None or not self._reconnect or self._closed:
+                return frame
+            self._drop_socket()  # the camera process went away: wait for it to come back
+        return None
+
+    def _drop_socket(self) -> None:
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
+
+    def _read_one(self) -> Frame | None:
         if self._sock is None:
             self._sock = self._connect()
         sock = self._sock
@@ -189,8 +209,8 @@ class IpcFrameSource:
             header = FrameHeader.unpack(bytes(head))
             pixels = self._read_exactly(sock, header.payload_bytes)
         except OSError:
-            if self.closed:
-                return None  # close() from another thread shut the socket under a blocked read
+            if self.closed or self._reconnect:
+                return None  # closed under a blocked read, or a broken stream to reconnect
             raise
         if pixels is None:
             return None
