@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "companion.commands.mission",
     "companion.commands.vehicle_sim",
     "companion.commands.calibrate",
+    "companion.commands.identify",
 )
 
 

@@ -10,7 +10,16 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "companion"
-CORE = ["frames.py", "state.py", "dynamics.py", "planning", "estimation", "control", "executive.py"]
+CORE = [
+    "frames.py",
+    "state.py",
+    "dynamics.py",
+    "planning",
+    "estimation",
+    "control",
+    "executive.py",
+    "identification.py",
+]
 ALLOWED_TOP = {
     "__future__",
     "numpy",
@@ -38,6 +47,7 @@ CORE_MODULES = {
     "companion.estimation",
     "companion.control",
     "companion.executive",
+    "companion.identification",
     "companion.errors",  # exceptions only: imports nothing
 }
 FORBIDDEN_AT_RUNTIME = [
