@@ -4,16 +4,17 @@ Pure (numpy/scipy, no files, no clocks): the shell (``companion identify``) read
 :class:`FlightSeries` and prints what :func:`identify` returns.
 
 **Attitude loop** (eq. 2 with a pure delay, per axis): ``T^2 eta'' + 2 d T eta' + eta = eta_ref(t - tau)``.
-The commands are held between setpoints (PX4 keeps the last one), so on the log's control grid (step h) the
-delayed, held command is a zero-order-hold input whose switches fall a fraction of a step into each
-interval; eq. 2 is stepped exactly across that split (:func:`attitude_filter`), which makes the simulated
-angle a smooth function of tau. The fit is output error: the model is simulated from the commands alone and
-compared with the measured angle, which stays unbiased in closed loop as long as the measurement noise is
-white. Per flown segment the initial angle and rate are free, and one constant offset per axis takes the
-autopilot's steady attitude error; those enter linearly and are solved for inside the residual (variable
-projection), so ``scipy.optimize.least_squares`` searches only (T, d, tau), started from the best point of
-a coarse grid. Parameter standard deviations are ``s^2 (J^T J)^-1`` from the projected residual's
-Jacobian: formal values, assuming white residuals (a model error makes them optimistic).
+The commands are held between setpoints (PX4 keeps the last one). On a 1 ms time grid (the rows' own times
+jitter with the loop's lateness, so the 100 Hz tick grid is not used) the delayed, held command is a
+zero-order-hold input whose switches fall a fraction of a step into an interval; eq. 2 is stepped exactly
+across that split (:func:`attitude_filter`) and the whole steps of the delay are a shift, which makes the
+simulated angle a smooth function of tau. The fit is output error: the model is simulated from the
+commands alone and compared with the measured angle, which stays unbiased in closed loop as long as the
+measurement noise is white. Per flown segment the initial angle and rate are free, and one constant offset
+per axis takes the autopilot's steady attitude error; those enter linearly and are solved for inside the
+residual (variable projection), so ``scipy.optimize.least_squares`` searches only (T, d, tau), started
+from the best point of a coarse grid. Parameter standard deviations are ``s^2 (J^T J)^-1`` from the
+projected residual's Jacobian, widened by the residual's correlation time (:func:`correlation_time`).
 
 **Hover thrust and drag** (eq. 1 with the thrust map ``u1 = thrust / hover_thrust * m g`` and drag
 ``-k_d v``): ``a = (g / hover_thrust) * thrust * R e3 - (k_d / m) v + w``, linear in ``g / hover_thrust``
@@ -23,9 +24,9 @@ velocity; both sides go through the same Gaussian low-pass, so the equation hold
 signals exactly and the derivative stays quiet on SIH's 1 cm/s velocity quantisation.
 
 Samples: an attitude or velocity column in the log holds the latest value the daemon had at each row, so a
-value is a new sample only where it changed (:func:`fresh_samples`); a fresh sample arrived at some time
-within the tick before its row, ``sample_age_s`` on average (half a tick for a daemon log, 0 when the
-simulator wrote the exact state at the tick), which is taken off the fitted delay.
+value is a new sample only where it changed (:func:`fresh_samples`), and it arrived some time after the
+previous row: it is placed mid-way between the two (:func:`sample_times`). A lockstep log holds the exact
+state at the row's time instead.
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ class FlightSeries:
     Measured columns hold NaN on rows that carry no new sample (see :func:`fresh_samples`).
     """
 
-    #: (N,) when each row was due on the control grid, s.
+    #: (N,) when each row's tick ran (its setpoint was computed, its latest samples read), s.
     t_s: FloatArray
     #: (N,) rows flown in OFFBOARD on our setpoints, airborne (see :func:`flown_rows`).
     flown: BoolArray
@@ -106,10 +107,11 @@ class FlightSeries:
     euler_rad: FloatArray
     #: (N, 3) measured ENU velocity, m/s.
     velocity_m_s: FloatArray
-    #: Mean age of a fresh attitude sample at its row, s.
-    euler_age_s: float = 0.0
-    #: Mean age of a fresh velocity sample at its row, s.
-    velocity_age_s: float = 0.0
+    #: The attitude samples arrived between rows (a daemon log: each row holds the latest one received),
+    #: rather than being the state at the row's time (a lockstep log).
+    euler_received: bool = True
+    #: The same for the velocity (truth in a daemon log: yes; the EKF's estimate at the tick: no).
+    velocity_received: bool = False
 
 
 @dataclass(frozen=True)
@@ -237,59 +239,59 @@ def flown_rows(
     return np.asarray(flown, dtype=bool)
 
 
+def sample_times(t_s: npt.ArrayLike, received: bool) -> FloatArray:
+    """Return when each row's sample was taken, s: mid-way since the previous row when it was received.
+
+    A received sample is the latest that had arrived by the row; it arrived after the previous row (or it
+    would not be new), so its arrival is taken as uniform between the two rows. The daemon's estimator
+    stamps an autopilot sample with its arrival too, so a delay measured to that time is the one it sees.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    if not received or len(t) < 2:
+        return t.copy()
+    previous = np.concatenate(([t[0] - (t[1] - t[0])], t[:-1]))
+    return np.asarray(0.5 * (t + previous), dtype=np.float64)
+
+
 @dataclass(frozen=True)
-class _Grid:
-    """The rows placed on the control grid: row i sits at grid index k[i]."""
+class _Timeline:
+    """The flight's time axis: the row period h, and the flown segments as (start, end) times."""
 
+    t0_s: float
     h_s: float
-    k: IntArray
-    n: int
-    #: (first, last) grid index of each flown segment.
-    segments: tuple[tuple[int, int], ...]
+    segments: tuple[tuple[float, float], ...]
 
 
-def _grid(series: FlightSeries, settings: IdentificationSettings) -> _Grid:
+def _timeline(series: FlightSeries, settings: IdentificationSettings) -> _Timeline:
     t = np.asarray(series.t_s, dtype=np.float64)
     ok = np.isfinite(t)
     if np.count_nonzero(ok) < 2:
         raise IdentificationError("the log has fewer than two timed rows")
     steps = np.diff(t[ok])
-    h = float(np.median(steps[steps > 0])) if np.any(steps > 0) else math.nan
-    if not math.isfinite(h) or h <= 0:
+    if not np.any(steps > 0):
         raise IdentificationError("the log's row times do not advance")
-    t0 = float(t[ok][0])
-    k = np.where(ok, np.round((np.where(ok, t, t0) - t0) / h), -1).astype(np.int64)
-    flown_k = k[series.flown & ok]
-    segments: list[tuple[int, int]] = []
-    if len(flown_k):
-        flown_k = np.unique(flown_k)
-        split = np.nonzero(np.diff(flown_k) * h > settings.max_gap_s)[0]
+    h = float(np.median(steps[steps > 0]))
+    flown_t = np.sort(t[series.flown & ok])
+    segments: list[tuple[float, float]] = []
+    if len(flown_t):
+        split = np.nonzero(np.diff(flown_t) > settings.max_gap_s)[0]
         starts = np.concatenate(([0], split + 1))
-        ends = np.concatenate((split, [len(flown_k) - 1]))
-        segments = [(int(flown_k[a]), int(flown_k[b])) for a, b in zip(starts, ends, strict=True)]
-    return _Grid(h, k, int(k.max()) + 1, tuple(segments))
+        ends = np.concatenate((split, [len(flown_t) - 1]))
+        segments = [(float(flown_t[a]), float(flown_t[b])) for a, b in zip(starts, ends, strict=True)]
+    return _Timeline(float(t[ok][0]), h, tuple(segments))
 
 
-def _held_on_grid(grid: _Grid, rows: BoolArray, values: FloatArray) -> FloatArray:
-    """Return the value in force at each grid index: the last one set at or before it (the first before)."""
-    out = np.full(grid.n, np.nan)
-    idx = np.nonzero(rows & (grid.k >= 0))[0]
-    if len(idx) == 0:
-        return out
-    out[grid.k[idx]] = values[idx]
-    have = np.isfinite(out)
-    last = np.where(have, np.arange(grid.n), 0)
-    np.maximum.accumulate(last, out=last)
-    filled = out[last]
-    filled[: int(np.argmax(have))] = out[int(np.argmax(have))]
-    return np.asarray(filled, dtype=np.float64)
+def _held(switch_t_s: FloatArray, values: FloatArray, t_s: FloatArray) -> FloatArray:
+    """Return the value in force at each time t_s: the last one set at or before it (the first before)."""
+    i = np.searchsorted(switch_t_s, t_s, side="right") - 1
+    return np.asarray(values[np.clip(i, 0, len(values) - 1)], dtype=np.float64)
 
 
-def _in_segments(grid: _Grid, k: IntArray) -> IntArray:
-    """Return the segment number of each grid index (-1 outside every segment)."""
-    seg = np.full(len(k), -1, dtype=np.int64)
-    for s, (a, b) in enumerate(grid.segments):
-        seg[(k >= a) & (k <= b)] = s
+def _segment_of(timeline: _Timeline, t_s: FloatArray) -> IntArray:
+    """Return the segment number of each time (-1 outside every segment)."""
+    seg = np.full(len(t_s), -1, dtype=np.int64)
+    for s, (a, b) in enumerate(timeline.segments):
+        seg[(t_s >= a) & (t_s <= b)] = s
     return seg
 
 
@@ -333,25 +335,30 @@ def _free_response(time_constant_s: float, damping: float, h_s: float, n: int) -
     return np.asarray(np.stack([from_angle, from_rate], axis=1), dtype=np.float64)
 
 
+#: Step of the attitude fit's time grid, s: row and sample times (which jitter with the loop's lateness)
+#: fall on it to within half a millisecond.
+FINE_STEP_S = 0.001
+
+
 @dataclass(frozen=True)
 class _AxisProblem:
-    """One axis prepared for the fit: the held command on the grid and the fresh measured samples."""
+    """One axis prepared for the fit on a fine time grid: the held command and the fresh samples."""
 
     axis: str
-    h_s: float
-    u: FloatArray  # (grid n,) command held on the grid, minus u_ref
+    h_s: float  # the fine grid's step
+    u: FloatArray  # (n grid,) the command in force at each grid time, minus u_ref
     u_ref: float
-    k: IntArray  # (n,) grid index of each measured sample
+    k: IntArray  # (n,) grid index of each measured sample (its sample time)
     y: FloatArray  # (n,) measured angle, minus u_ref
     segment: IntArray  # (n,) segment number of each sample
-    segments: tuple[tuple[int, int], ...]
-    age_s: float
+    segments: tuple[tuple[int, int], ...]  # (first, last) grid index of each segment
 
 
-def _axis_problem(series: FlightSeries, grid: _Grid, axis: int) -> _AxisProblem:
+def _axis_problem(series: FlightSeries, timeline: _Timeline, axis: int) -> _AxisProblem:
+    t = np.asarray(series.t_s, dtype=np.float64)
     cmd = np.asarray(series.cmd_euler_rad[:, axis], dtype=np.float64)
     meas = np.asarray(series.euler_rad[:, axis], dtype=np.float64)
-    sent = series.sent & np.isfinite(cmd)
+    sent = series.sent & np.isfinite(cmd) & np.isfinite(t)
     if axis == 2:
         # Yaw: unwrap both, then put the command on the measurement's turn (eq. 2 turns the short way).
         cmd = cmd.copy()
@@ -359,12 +366,24 @@ def _axis_problem(series: FlightSeries, grid: _Grid, axis: int) -> _AxisProblem:
         cmd[sent] = np.unwrap(cmd[sent])
         have = np.isfinite(meas)
         meas[have] = np.unwrap(meas[have])
-    u = _held_on_grid(grid, sent, cmd)
-    rows = np.nonzero(np.isfinite(meas) & series.flown & (grid.k >= 0))[0]
-    k = grid.k[rows]
-    segment = _in_segments(grid, k)
+    h = min(FINE_STEP_S, timeline.h_s)
+    # The grid starts early enough for the commands that mature inside the first segment.
+    t_lo = max(timeline.t0_s, timeline.segments[0][0] - 0.5) if timeline.segments else timeline.t0_s
+    t_hi = timeline.segments[-1][1] if timeline.segments else t_lo
+    n_grid = round((t_hi - t_lo) / h) + 1
+    switch_t, switch_u = t[sent], cmd[sent]
+    grid_t: FloatArray = t_lo + h * np.arange(n_grid, dtype=np.float64)
+    u = _held(switch_t, switch_u, grid_t) if len(switch_t) else np.full(n_grid, np.nan)
+    rows = np.nonzero(np.isfinite(meas) & series.flown & np.isfinite(t))[0]
+    segment = _segment_of(timeline, t[rows])
     keep = segment >= 0
-    rows, k, segment = rows[keep], k[keep], segment[keep]
+    rows, segment = rows[keep], segment[keep]
+    taken = sample_times(t, series.euler_received)[rows]
+    k = np.round((taken - t_lo) / h).astype(np.int64)
+    segments = tuple((round((a - t_lo) / h), round((b - t_lo) / h)) for a, b in timeline.segments)
+    # A sample taken before its segment's first grid time (mid-way since the row before) starts it there.
+    starts = np.array([a for a, _ in segments], dtype=np.int64)
+    k = np.clip(k, starts[segment] if len(segment) else 0, n_grid - 1)
     y = meas[rows]
     if axis == 2 and len(y) and np.all(np.isfinite(u)):
         turns = np.round((np.median(u[k]) - np.median(y)) / (2.0 * math.pi))
@@ -372,14 +391,13 @@ def _axis_problem(series: FlightSeries, grid: _Grid, axis: int) -> _AxisProblem:
     u_ref = float(np.median(y)) if len(y) else 0.0
     return _AxisProblem(
         axis=AXES[axis],
-        h_s=grid.h_s,
+        h_s=h,
         u=u - u_ref,
         u_ref=u_ref,
         k=k,
         y=y - u_ref,
         segment=segment,
-        segments=grid.segments,
-        age_s=series.euler_age_s,
+        segments=segments,
     )
 
 
@@ -388,8 +406,8 @@ def _basis(problem: _AxisProblem, T: float, d: float) -> FloatArray:
     n_seg = len(problem.segments)
     A = np.zeros((len(problem.k), 2 * n_seg + 1))
     for s, (a, b) in enumerate(problem.segments):
-        free = _free_response(T, d, problem.h_s, b - a + 1)
         rows = problem.segment == s
+        free = _free_response(T, d, problem.h_s, b - a + 1)
         A[rows, 2 * s : 2 * s + 2] = free[problem.k[rows] - a]
     A[:, -1] = 1.0
     return A
@@ -402,19 +420,20 @@ def _linear_part(problem: _AxisProblem, T: float, d: float) -> tuple[FloatArray,
     return A, np.asarray(Q, dtype=np.float64)
 
 
-def _axis_residual(
-    problem: _AxisProblem, theta: Sequence[float], linear: tuple[FloatArray, FloatArray] | None = None
-) -> tuple[FloatArray, FloatArray]:
-    """Return (residual, linear coefficients) of measured - model for theta = (T, d, delay) (varpro).
+def _forced(problem: _AxisProblem, T: float, d: float, tau: float) -> FloatArray:
+    """Return the model angle at the samples from the commands alone (from rest before the grid)."""
+    # The whole steps of the delay are a shift; only its fraction goes into the filter (a short one).
+    m = math.floor(tau / problem.h_s + 1e-9)
+    b, a = attitude_filter(T, d, max(tau - m * problem.h_s, 0.0), problem.h_s)
+    y = lfilter(b, a, problem.u)
+    return np.asarray(y[np.maximum(problem.k - m, 0)], dtype=np.float64)
 
-    ``linear`` is :func:`_linear_part` at theta's (T, d) when the caller already has it.
-    """
+
+def _axis_residual(problem: _AxisProblem, theta: Sequence[float]) -> tuple[FloatArray, FloatArray]:
+    """Return (residual, linear coefficients) of measured - model for theta = (T, d, delay) (varpro)."""
     T, d, tau = float(theta[0]), float(theta[1]), float(theta[2])
-    # The measured sample is age_s older than its row: the model's delay is the vehicle's plus that age.
-    b, a = attitude_filter(T, d, tau + problem.age_s, problem.h_s)
-    forced = lfilter(b, a, problem.u)[problem.k]
-    A, Q = linear if linear is not None else _linear_part(problem, T, d)
-    target = problem.y - forced
+    A, Q = _linear_part(problem, T, d)
+    target = problem.y - _forced(problem, T, d, tau)
     residual = target - Q @ (Q.T @ target)
     coef, *_ = np.linalg.lstsq(A, target - residual, rcond=None)
     return np.asarray(residual, dtype=np.float64), np.asarray(coef, dtype=np.float64)
@@ -423,9 +442,8 @@ def _axis_residual(
 def _projected_residual(problem: _AxisProblem, theta: Sequence[float]) -> FloatArray:
     """Return measured - model for theta with the linear part projected out (the search's residual)."""
     T, d, tau = float(theta[0]), float(theta[1]), float(theta[2])
-    b, a = attitude_filter(T, d, tau + problem.age_s, problem.h_s)
-    target = problem.y - lfilter(b, a, problem.u)[problem.k]
     _, Q = _linear_part(problem, T, d)
+    target = problem.y - _forced(problem, T, d, tau)
     return np.asarray(target - Q @ (Q.T @ target), dtype=np.float64)
 
 
@@ -438,11 +456,35 @@ def _excitation(problem: _AxisProblem) -> tuple[float, float]:
     return float(np.sqrt(np.mean(fast[problem.k] ** 2))), float(np.std(problem.u[problem.k]))
 
 
+def correlation_time(residual: npt.ArrayLike, max_lag: int = 500) -> float:
+    """Return the residual's integrated autocorrelation time in samples (1 for white noise).
+
+    ``1 + 2 sum rho_k`` summed up to the first lag where the autocorrelation ``rho_k`` is no longer positive:
+    n correlated residuals carry the information of n / that many independent ones.
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    r = r - r.mean()
+    energy = float(r @ r)
+    if len(r) < 3 or energy <= 0.0:
+        return 1.0
+    total = 1.0
+    for k in range(1, min(max_lag, len(r) - 1)):
+        rho = float(r[:-k] @ r[k:]) / energy
+        if rho <= 0.0:
+            break
+        total += 2.0 * rho
+    return total
+
+
 def _covariance(jac: FloatArray, residual: FloatArray, n_linear: int) -> FloatArray:
-    """Return the formal covariance s^2 (J^T J)^-1 of the nonlinear parameters (varpro Jacobian)."""
+    """Return the parameters' covariance: ``s^2 (J^T J)^-1``, widened by the residual's correlation time.
+
+    The formal value assumes white residuals; timing errors (host stalls), model errors and the low-pass of
+    the thrust fit make them correlated, and then the formal value is several times too optimistic.
+    """
     n, p = jac.shape
     dof = max(n - p - n_linear, 1)
-    s2 = float(residual @ residual) / dof
+    s2 = float(residual @ residual) / dof * correlation_time(residual)
     try:
         cov: FloatArray = s2 * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
@@ -462,9 +504,11 @@ def _coarse_start(problem: _AxisProblem, settings: IdentificationSettings) -> tu
     for T in Ts:
         for d in ds:
             _, Q = _linear_part(problem, float(T), float(d))
+            # The grid's delays are whole steps of the fine grid: one filter run, shifted.
+            y = lfilter(*attitude_filter(float(T), float(d), 0.0, problem.h_s), problem.u)
             for tau in taus:
-                b, a = attitude_filter(float(T), float(d), float(tau) + problem.age_s, problem.h_s)
-                target = problem.y - lfilter(b, a, problem.u)[problem.k]
+                m = round(float(tau) / problem.h_s)
+                target = problem.y - y[np.maximum(problem.k - m, 0)]
                 r = target - Q @ (Q.T @ target)
                 cost = float(r @ r)
                 if cost < best[0]:
@@ -482,11 +526,10 @@ def fit_attitude_axis(
 ) -> AxisFit:
     """Return eq. 2's T, d and pure delay of one axis (0 roll, 1 pitch, 2 yaw) fitted to the flight."""
     settings = settings or IdentificationSettings()
-    grid = _grid(series, settings)
-    if not grid.segments:
+    timeline = _timeline(series, settings)
+    if not timeline.segments:
         return AxisFit(AXES[axis], False, "no flown OFFBOARD segment")
-    problem = _axis_problem(series, grid, axis)
-    return _fit_axis(problem, settings)
+    return _fit_axis(_axis_problem(series, timeline, axis), settings)
 
 
 def _fit_axis(problem: _AxisProblem, settings: IdentificationSettings) -> AxisFit:
@@ -594,16 +637,16 @@ def fit_shared_delay(
 # --- hover thrust and drag ---------------------------------------------------------------------------
 
 
-def _resampled(grid: _Grid, rows: BoolArray, values: FloatArray, age_s: float) -> FloatArray:
-    """Return (grid n, k) values linearly interpolated from the fresh samples at their arrival times."""
-    idx = np.nonzero(rows & np.all(np.isfinite(values), axis=1) & (grid.k >= 0))[0]
-    out = np.full((grid.n, values.shape[1]), np.nan)
-    if len(idx) < 2:
+def _interpolated(times_s: FloatArray, values: FloatArray, t_s: FloatArray) -> FloatArray:
+    """Return (len(t_s), k) values linearly interpolated between samples (NaN outside them)."""
+    out = np.full((len(t_s), values.shape[1]), np.nan)
+    ok = np.isfinite(times_s) & np.all(np.isfinite(values), axis=1)
+    if np.count_nonzero(ok) < 2:
         return out
-    t_grid = np.arange(grid.n) * grid.h_s
-    t_sample = grid.k[idx] * grid.h_s - age_s
+    order = np.argsort(times_s[ok], kind="stable")
+    ts, vs = times_s[ok][order], values[ok][order]
     for j in range(values.shape[1]):
-        out[:, j] = np.interp(t_grid, t_sample, values[idx, j], left=np.nan, right=np.nan)
+        out[:, j] = np.interp(t_s, ts, vs[:, j], left=np.nan, right=np.nan)
     return out
 
 
@@ -620,36 +663,39 @@ def fit_thrust(
     """
     settings = settings or IdentificationSettings()
     g = settings.gravity_m_s2
-    grid = _grid(series, settings)
-    if not grid.segments:
+    timeline = _timeline(series, settings)
+    if not timeline.segments:
         raise IdentificationError("no flown OFFBOARD segment: the vehicle never flew our setpoints airborne")
-    h = grid.h_s
+    h = timeline.h_s
     sigma = settings.smoothing_s / h
     trim = math.ceil(3.0 * sigma)
-    velocity = _resampled(
-        grid, fresh_samples(series.velocity_m_s), series.velocity_m_s, series.velocity_age_s
-    )
-    euler = series.euler_rad.copy()
-    have = np.all(np.isfinite(euler), axis=1)
-    euler[have, 2] = np.unwrap(euler[have, 2])
-    attitude = _resampled(grid, have, euler, series.euler_age_s)
-    sent = series.sent & np.isfinite(series.cmd_thrust_norm)
-    thrust_held = _held_on_grid(grid, sent, np.asarray(series.cmd_thrust_norm, dtype=np.float64))
-    # The thrust acts with the attitude loop's delay (PX4 applies the whole setpoint at once).
-    t_grid = np.arange(grid.n) * h
-    lag = np.clip(np.floor((t_grid - delay_s) / h + 1e-9).astype(np.int64), 0, grid.n - 1)
-    thrust = thrust_held[lag]
+    t = np.asarray(series.t_s, dtype=np.float64)
+    v_rows = fresh_samples(series.velocity_m_s)
+    v_times = sample_times(t, series.velocity_received)[v_rows]
+    v_values = np.asarray(series.velocity_m_s, dtype=np.float64)[v_rows]
+    euler = np.asarray(series.euler_rad, dtype=np.float64)
+    e_rows = np.all(np.isfinite(euler), axis=1) & np.isfinite(t)
+    e_times = sample_times(t, series.euler_received)[e_rows]
+    e_values = euler[e_rows].copy()
+    e_values[:, 2] = np.unwrap(e_values[:, 2])
+    sent = series.sent & np.isfinite(series.cmd_thrust_norm) & np.isfinite(t)
+    thrust_t, thrust_v = t[sent], np.asarray(series.cmd_thrust_norm, dtype=np.float64)[sent]
+    if len(thrust_t) == 0:
+        raise IdentificationError("no thrust was commanded (cmd_thrust_norm is NaN on every sent row)")
     rows_A: list[FloatArray] = []
     rows_y: list[FloatArray] = []
     speed: list[FloatArray] = []
-    for a, b in grid.segments:
-        if b - a + 1 <= 2 * trim + 2:
+    for a, b in timeline.segments:
+        t_grid: FloatArray = a + h * np.arange(int((b - a) / h) + 1, dtype=np.float64)
+        if len(t_grid) <= 2 * trim + 2:
             continue
-        sl = slice(a, b + 1)
-        v, e, f = velocity[sl], attitude[sl], thrust[sl]
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(e)) and np.all(np.isfinite(f))):
+        v = _interpolated(v_times, v_values, t_grid)
+        e = _interpolated(e_times, e_values, t_grid)
+        # The thrust acts with the attitude loop's delay (PX4 applies the whole setpoint at once).
+        f = _held(thrust_t, thrust_v, t_grid - delay_s)
+        ok = np.all(np.isfinite(v), axis=1) & np.all(np.isfinite(e), axis=1) & np.isfinite(f)
+        if not np.all(ok):
             # A gap in the samples: use the longest finite stretch.
-            ok = np.all(np.isfinite(v), axis=1) & np.all(np.isfinite(e), axis=1) & np.isfinite(f)
             if not np.any(ok):
                 continue
             edges = np.diff(np.concatenate(([0], ok.astype(np.int8), [0])))
@@ -742,12 +788,12 @@ def identify(
     segment, or roll or pitch was not excited enough to be identified.
     """
     settings = settings or IdentificationSettings()
-    grid = _grid(series, settings)
-    if not grid.segments:
+    timeline = _timeline(series, settings)
+    if not timeline.segments:
         raise IdentificationError(
             "no flown OFFBOARD segment: no row in takeoff/route with a setpoint sent and the vehicle airborne"
         )
-    problems = [_axis_problem(series, grid, i) for i in range(3)]
+    problems = [_axis_problem(series, timeline, i) for i in range(3)]
     fits = [_fit_axis(p, settings) for p in problems]
     missing = [f for f in fits[:2] if not f.identified]
     if missing:
@@ -755,7 +801,7 @@ def identify(
     chosen = [i for i, f in enumerate(fits) if f.identified]
     shared = fit_shared_delay([problems[i] for i in chosen], [fits[i] for i in chosen], settings)
     thrust = fit_thrust(series, mass_kg, shared.delay_s, settings)
-    flown_s = sum((b - a + 1) * grid.h_s for a, b in grid.segments)
+    flown_s = sum(b - a + timeline.h_s for a, b in timeline.segments)
     notes: list[str] = []
     if not fits[2].identified:
         notes.append(f"yaw not identified: {fits[2].reason}")
@@ -766,6 +812,6 @@ def identify(
         shared=shared,
         thrust=thrust,
         flown_s=flown_s,
-        n_segments=len(grid.segments),
+        n_segments=len(timeline.segments),
         notes=tuple(notes),
     )

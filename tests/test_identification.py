@@ -131,15 +131,15 @@ def series_of(columns: dict[str, Any], source: str = "autopilot") -> FlightSerie
     euler = np.stack([columns[att.format(a)] for a in AXES], axis=1)
     velocity = np.stack([columns[vel.format(v)] for v in ("vx", "vy", "vz")], axis=1)
     return FlightSeries(
-        t_s=columns["tick_s"],
+        t_s=columns["t_s"],
         flown=flown_rows(columns["state"], columns["stream"], columns["est_z_m"]),
         sent=columns["stream"] == 1.0,
         cmd_euler_rad=np.stack([columns[f"cmd_{a}_rad"] for a in AXES], axis=1),
         cmd_thrust_norm=columns["cmd_thrust_norm"],
         euler_rad=np.where(fresh_samples(euler)[:, None], euler, np.nan),
         velocity_m_s=np.where(fresh_samples(velocity)[:, None], velocity, np.nan),
-        euler_age_s=0.005,
-        velocity_age_s=0.0 if source == "autopilot" else 0.005,
+        euler_received=True,
+        velocity_received=source == "truth",
     )
 
 

@@ -140,17 +140,14 @@ def load_series(
     if not chosen:
         raise LogError(f"{table}: no measured attitude and velocity (true_*, att_* and est_* all NaN)")
     att, vel, height = _SOURCES[chosen]
-    tick = np.asarray(columns["tick_s"], dtype=np.float64)
-    t = np.where(np.isfinite(tick), tick, np.asarray(columns["t_s"], dtype=np.float64))
+    t = np.asarray(columns["t_s"], dtype=np.float64)
     euler = np.stack([columns[att.format(a)] for a in AXES], axis=1)
     velocity = np.stack([columns[vel.format(v)] for v in _V], axis=1)
     euler = np.where(fresh_samples(euler)[:, None], euler, np.nan)
     velocity = np.where(fresh_samples(velocity)[:, None], velocity, np.nan)
-    steps = np.diff(t[np.isfinite(t)])
-    h = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 0.0
-    # A daemon log holds the latest sample that had arrived by each row: on average half a tick old. A
-    # lockstep log holds the exact state at the tick; the EKF's velocity is computed at the tick.
-    received_age = 0.0 if meta.get("mode") == "lockstep" else 0.5 * h
+    # A daemon log holds the latest sample that had arrived by each row; a lockstep log the exact state at
+    # the tick; the EKF's velocity is computed at the tick.
+    received = meta.get("mode") != "lockstep"
     series = FlightSeries(
         t_s=t,
         flown=flown_rows(columns["state"], columns["stream"], columns[height]),
@@ -159,8 +156,8 @@ def load_series(
         cmd_thrust_norm=np.asarray(columns["cmd_thrust_norm"], dtype=np.float64),
         euler_rad=euler,
         velocity_m_s=velocity,
-        euler_age_s=received_age,
-        velocity_age_s=received_age if chosen == "truth" else 0.0,
+        euler_received=received,
+        velocity_received=received and chosen == "truth",
     )
     return series, chosen, meta, columns
 
@@ -230,7 +227,8 @@ def report_text(result: Identification, source: str, meta: dict[str, Any], colum
         f"{result.flown_s:.1f} s flown in OFFBOARD in {result.n_segments} segment(s); "
         f"attitude from {attitude}, acceleration from {velocity}",
         "",
-        "attitude loop, eq. 2 + pure delay, each axis fitted on its own (± formal std from the Jacobian):",
+        "attitude loop, eq. 2 + pure delay, each axis fitted on its own (± std from the Jacobian, widened "
+        "for correlated residuals):",
         f"  {'axis':<6}{'T (s)':>18}{'d':>16}{'delay (ms)':>15}{'offset (deg)':>14}{'RMS (deg)':>11}"
         f"{'VAF':>8}{'samples':>9}{'excitation (deg)':>18}",
     ]
