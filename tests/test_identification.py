@@ -276,3 +276,13 @@ def test_that_the_cli_refuses_truth_on_a_log_without_it(
     log = _write_log(tmp_path / "real", columns, mass_kg=1.0)
     assert main(["identify", str(log), "--source", "truth"]) == 2
     assert "no truth from the simulator" in capsys.readouterr().err
+
+
+def test_that_the_cli_refuses_an_unexcited_flight_with_exit_1_naming_the_axes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    columns = synthetic_flight(np.random.default_rng(4), Vehicle(), duration_s=8.0, excited=False)
+    log = _write_log(tmp_path / "still", columns, mass_kg=1.0)
+    assert main(["identify", str(log)]) == 1
+    err = capsys.readouterr().err
+    assert "roll not identified: not excited" in err and str(log) in err

@@ -28,6 +28,7 @@ from companion.identification import (
     AXES,
     FlightSeries,
     Identification,
+    IdentificationError,
     flown_rows,
     fresh_samples,
     identify,
@@ -321,7 +322,12 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    result = identify(series, mass)
+    try:
+        result = identify(series, mass)
+    except IdentificationError as exc:
+        seen = list(dict.fromkeys(str(v) for v in columns["state"] if str(v)))
+        states = f" (states in the log: {', '.join(seen)})" if not np.any(series.flown) else ""
+        raise IdentificationError(f"{args.log_dir}: {exc}{states}") from None
     text, data = vehicle_block(result, logged, mass_note)
     try:
         decode(yaml.safe_load(text)["vehicle"], VehicleConfig, source="identified vehicle")
