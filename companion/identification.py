@@ -601,7 +601,9 @@ def fit_shared_delay(
 ) -> SharedDelayFit:
     """Return the axes refitted together: T and d per axis, one delay for all (the config has one)."""
     lo1, hi1 = _bounds(settings)
-    weights = [1.0 / max(f.delay_std_s, 1e-6) ** 2 for f in starts]
+    stds = [f.delay_std_s for f in starts]
+    usable = all(math.isfinite(v) and v > 0.0 for v in stds)
+    weights = [1.0 / v**2 for v in stds] if usable else [1.0] * len(starts)
     tau0 = float(np.average([f.delay_s for f in starts], weights=weights))
     x0 = [v for f in starts for v in (f.time_constant_s, f.damping)] + [tau0]
     lo = [v for _ in starts for v in lo1[:2]] + [lo1[2]]

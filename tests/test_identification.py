@@ -286,3 +286,39 @@ def test_that_the_cli_refuses_an_unexcited_flight_with_exit_1_naming_the_axes(
     assert main(["identify", str(log)]) == 1
     err = capsys.readouterr().err
     assert "roll not identified: not excited" in err and str(log) in err
+
+
+@pytest.mark.slow
+def test_that_a_closed_loop_lockstep_route_of_the_px4_like_vehicle_is_recovered() -> None:
+    from companion.sim.lockstep import run_lockstep, scenario_config
+    from companion.sim.scenarios import load_scenario
+
+    # The real controller on its EKF flies route A (the attitude commands come from the closed loop, and
+    # so depend on the sensor noise); 0.5 deg of noise is added to the logged true attitude.
+    scenario = load_scenario("px4-like")
+    record = run_lockstep(scenario, scenario_config(scenario), seed=3).record
+    rng = np.random.default_rng(5)
+    n = len(record.t_s)
+    result = identify(
+        FlightSeries(
+            t_s=record.t_s,
+            flown=record.phase >= 0,
+            sent=np.ones(n, dtype=bool),
+            cmd_euler_rad=record.cmd_euler_rad,
+            cmd_thrust_norm=record.cmd_thrust_normalised,
+            euler_rad=record.true_euler_rad + math.radians(0.5) * rng.standard_normal((n, 3)),
+            velocity_m_s=record.true_velocity_m_s,
+            euler_received=False,
+            velocity_received=False,
+        ),
+        scenario.vehicle.mass_kg,
+    )
+    truth = scenario.vehicle
+    shared = result.shared
+    assert shared.axes == ("roll", "pitch")  # route A flies with a fixed yaw
+    assert not result.axes[2].identified and "not excited" in result.axes[2].reason
+    np.testing.assert_allclose(shared.time_constant_s, truth.attitude.time_constant_s[:2], rtol=0.03)
+    np.testing.assert_allclose(shared.damping, truth.attitude.damping[:2], rtol=0.03)
+    assert shared.delay_s == pytest.approx(truth.attitude.delay_s, abs=0.003)
+    assert result.thrust.hover_thrust == pytest.approx(truth.hover_thrust, abs=0.002)
+    assert result.thrust.drag_n_per_m_s == pytest.approx(truth.drag_n_per_m_s, rel=0.03)
