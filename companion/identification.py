@@ -75,8 +75,6 @@ class IdentificationSettings:
     min_samples: int = 300
     #: Flown rows further apart than this split a segment, s (beyond, the command history is unreliable).
     max_gap_s: float = 0.25
-    #: A take-off counts as airborne once the height rose this much above its first row, m.
-    liftoff_height_m: float = 0.1
     #: Standard deviation of the Gaussian low-pass of the thrust/drag fit, s.
     smoothing_s: float = 0.1
     #: The drag is identified when the horizontal speed's RMS reaches this, m/s.
@@ -560,7 +558,7 @@ def _fit_axis(problem: _AxisProblem, settings: IdentificationSettings) -> AxisFi
     cov = _covariance(np.asarray(result.jac), residual, len(coef))
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     T, d, tau = (float(v) for v in result.x)
-    reason = _check_fit(name, T, d, tau, float(std[0]), float(std[1]), settings)
+    reason = _check_fit(T, d, tau, float(std[0]), float(std[1]), settings)
     return replace(
         unfitted,
         identified=not reason,
@@ -578,7 +576,7 @@ def _fit_axis(problem: _AxisProblem, settings: IdentificationSettings) -> AxisFi
 
 
 def _check_fit(
-    name: str, T: float, d: float, tau: float, T_std: float, d_std: float, settings: IdentificationSettings
+    T: float, d: float, tau: float, T_std: float, d_std: float, settings: IdentificationSettings
 ) -> str:
     """Return why a fit is not accepted (empty when it is)."""
     lo, hi = _bounds(settings)
@@ -586,17 +584,17 @@ def _check_fit(
         # No delay at all is a vehicle, not a failed fit.
         at_low = value <= low * (1 + 1e-6) + 1e-9 and not (what == "delay" and low == 0.0)
         if at_low or value >= high * (1 - 1e-6):
-            return f"{name}: {what} = {value:.4g} ran into its bound [{low}, {high}] (the model does not fit)"
+            return f"{what} = {value:.4g} ran into its bound [{low}, {high}] (the model does not fit)"
     rel = max(T_std / T, d_std / d)
     if not math.isfinite(rel) or rel > settings.max_relative_std:
         return (
-            f"{name}: poorly determined (T {T:.4f} +- {T_std:.4f} s, d {d:.3f} +- {d_std:.3f}; needs "
+            f"poorly determined (T {T:.4f} +- {T_std:.4f} s, d {d:.3f} +- {d_std:.3f}; needs "
             f"{settings.max_relative_std:.0%}): fly turns or attitude steps"
         )
     return ""
 
 
-def fit_shared_delay(
+def _fit_shared_delay(
     problems: Sequence[_AxisProblem], starts: Sequence[AxisFit], settings: IdentificationSettings
 ) -> SharedDelayFit:
     """Return the axes refitted together: T and d per axis, one delay for all (the config has one)."""
@@ -801,7 +799,7 @@ def identify(
     if missing:
         raise IdentificationError("; ".join(f"{f.axis} not identified: {f.reason}" for f in missing))
     chosen = [i for i, f in enumerate(fits) if f.identified]
-    shared = fit_shared_delay([problems[i] for i in chosen], [fits[i] for i in chosen], settings)
+    shared = _fit_shared_delay([problems[i] for i in chosen], [fits[i] for i in chosen], settings)
     thrust = fit_thrust(series, mass_kg, shared.delay_s, settings)
     flown_s = sum(b - a + timeline.h_s for a, b in timeline.segments)
     notes: list[str] = []
