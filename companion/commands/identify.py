@@ -93,8 +93,8 @@ def _header(path: Path) -> list[str]:
         raise LogError(f"{path}: unreadable ({exc})") from None
 
 
-def _finite_any(columns: dict[str, Any], names: list[str], rows: Any) -> bool:
-    return bool(np.any(np.all(np.isfinite(np.stack([columns[n][rows] for n in names], axis=1)), axis=1)))
+def _finite_any(columns: dict[str, Any], names: list[str]) -> bool:
+    return bool(np.any(np.all(np.isfinite(np.stack([columns[n] for n in names], axis=1)), axis=1)))
 
 
 def load_series(
@@ -117,7 +117,6 @@ def load_series(
     if len(columns["t_s"]) < 2:
         raise LogError(f"{table}: fewer than two rows")
     meta = _read_meta(log_dir)
-    every = slice(None)
     candidates = [source] if source else ["truth", "autopilot"]
     chosen = ""
     for name in candidates:
@@ -128,8 +127,8 @@ def load_series(
             if source:
                 raise LogError(f"{table}: missing columns {', '.join(absent)} (for --source {name})")
             continue
-        if _finite_any(columns, [att.format(a) for a in AXES], every) and _finite_any(
-            columns, [vel.format(v) for v in _V], every
+        if _finite_any(columns, [att.format(a) for a in AXES]) and _finite_any(
+            columns, [vel.format(v) for v in _V]
         ):
             chosen = name
             break
