@@ -110,6 +110,9 @@ class FlightSeries:
     euler_received: bool = True
     #: The same for the velocity (truth in a daemon log: yes; the EKF's estimate at the tick: no).
     velocity_received: bool = False
+    #: (N,) when each row's attitude sample was valid, s, where the log says (the autopilot's own timestamp
+    #: on the daemon's clock: the row's time minus ``att_age_ms``); NaN or None: placed by the rule above.
+    euler_valid_t_s: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -251,6 +254,15 @@ def sample_times(t_s: npt.ArrayLike, received: bool) -> FloatArray:
     return np.asarray(0.5 * (t + previous), dtype=np.float64)
 
 
+def _euler_times(series: FlightSeries) -> FloatArray:
+    """Return when each row's attitude sample was valid: the log's stamp where it has one, else the rule."""
+    times = sample_times(series.t_s, series.euler_received)
+    if series.euler_valid_t_s is not None:
+        stamped = np.asarray(series.euler_valid_t_s, dtype=np.float64)
+        times = np.where(np.isfinite(stamped), stamped, times)
+    return times
+
+
 @dataclass(frozen=True)
 class _Timeline:
     """The flight's time axis: the row period h, and the flown segments as (start, end) times."""
@@ -376,7 +388,7 @@ def _axis_problem(series: FlightSeries, timeline: _Timeline, axis: int) -> _Axis
     segment = _segment_of(timeline, t[rows])
     keep = segment >= 0
     rows, segment = rows[keep], segment[keep]
-    taken = sample_times(t, series.euler_received)[rows]
+    taken = _euler_times(series)[rows]
     k = np.round((taken - t_lo) / h).astype(np.int64)
     segments = tuple((round((a - t_lo) / h), round((b - t_lo) / h)) for a, b in timeline.segments)
     # A sample taken before its segment's first grid time (mid-way since the row before) starts it there.
@@ -675,7 +687,7 @@ def fit_thrust(
     v_values = np.asarray(series.velocity_m_s, dtype=np.float64)[v_rows]
     euler = np.asarray(series.euler_rad, dtype=np.float64)
     e_rows = np.all(np.isfinite(euler), axis=1) & np.isfinite(t)
-    e_times = sample_times(t, series.euler_received)[e_rows]
+    e_times = _euler_times(series)[e_rows]
     e_values = euler[e_rows].copy()
     e_values[:, 2] = np.unwrap(e_values[:, 2])
     sent = series.sent & np.isfinite(series.cmd_thrust_norm) & np.isfinite(t)

@@ -27,6 +27,7 @@ from companion.flightlog import read_table
 from companion.identification import (
     AXES,
     FlightSeries,
+    FloatArray,
     Identification,
     IdentificationError,
     flown_rows,
@@ -148,9 +149,19 @@ def load_series(
     # A daemon log holds the latest sample that had arrived by each row; a lockstep log the exact state at
     # the tick; the EKF's velocity is computed at the tick.
     received = meta.get("mode") != "lockstep"
+    flown = flown_rows(columns["state"], columns["stream"], columns[height])
+    kinds = np.asarray([str(k) for k in columns["setpoint"]], dtype=object)
+    if np.any(np.isin(kinds, ["none", "idle", "lift_off", "track"])):
+        # Newer logs say what each setpoint was: only the control law's ("track") flies eq. 2; idle and
+        # lift-off setpoints hold the vehicle level on the ground.
+        flown &= kinds == "track"
+    valid_t: FloatArray | None = None
+    if chosen == "autopilot" and "att_age_ms" in header:
+        # The autopilot's own sample time on the daemon's clock, as the EKF uses it.
+        valid_t = t - np.asarray(columns["att_age_ms"], dtype=np.float64) / 1000.0
     series = FlightSeries(
         t_s=t,
-        flown=flown_rows(columns["state"], columns["stream"], columns[height]),
+        flown=flown,
         sent=np.asarray(columns["stream"], dtype=np.float64) == 1.0,
         cmd_euler_rad=np.stack([columns[f"cmd_{a}_rad"] for a in AXES], axis=1),
         cmd_thrust_norm=np.asarray(columns["cmd_thrust_norm"], dtype=np.float64),
@@ -158,6 +169,7 @@ def load_series(
         velocity_m_s=velocity,
         euler_received=received,
         velocity_received=received and chosen == "truth",
+        euler_valid_t_s=valid_t,
     )
     return series, chosen, meta, columns
 
