@@ -55,9 +55,9 @@ def synthetic_flight(
     The commands are attitude steps of up to 6 deg held 0.3-0.8 s (yaw steps of up to 10 deg) and thrust
     steps of 4 % around the tilt-compensated hover thrust, sent at 100 Hz with up to 0.4 ms of lateness; the
     plant runs at 1 kHz behind a pure delay. Like the daemon's rows, each holds the latest sample that has
-    arrived: the autopilot's attitude at 50.3 Hz with 0.5 deg noise, the simulator's truth at 100.7 Hz
-    (attitude with 0.5 deg noise, velocity quantised to 1 cm/s as SIH sends it); the EKF's velocity is
-    the true one plus 0.02 m/s noise, at the tick.
+    arrived: the autopilot's attitude at 50.3 Hz with 0.5 deg noise (and its age, ``att_age_ms``), the
+    simulator's truth at 100.7 Hz (attitude with 0.5 deg noise, velocity quantised to 1 cm/s as SIH sends
+    it); the EKF's velocity is the true one plus 0.02 m/s noise, at the tick.
     """
     plant = PlantParams(
         mass_kg=vehicle.mass_kg,
@@ -85,6 +85,7 @@ def synthetic_flight(
     x = hover_state([0.0, 0.0, 1.0])
     delay = CommandDelay(vehicle.delay_s, [vehicle.mass_kg * G, 0.0, 0.0, 0.0])
     att = np.full(3, np.nan)
+    att_t = math.nan
     true_e = np.full(3, np.nan)
     true_v = np.full(3, np.nan)
     out = {name: np.full(n_rows, np.nan) for name in COLUMNS}
@@ -94,6 +95,7 @@ def synthetic_flight(
     while row < n_rows:
         while next_att <= t:
             att = x[6:9] + sigma_att * rng.standard_normal(3)
+            att_t = t
             next_att += att_period
         while next_truth <= t:
             true_e = x[6:9] + sigma_att * rng.standard_normal(3)
@@ -107,6 +109,7 @@ def synthetic_flight(
             for j, a in enumerate(AXES):
                 out[f"cmd_{a}_rad"][row] = cmd[row, j]
                 out[f"att_{a}_rad"][row] = att[j]
+                out["att_age_ms"][row] = (t_row[row] - att_t) * 1000.0
                 out[f"true_{a}_rad"][row] = true_e[j]
             for j, v in enumerate(("vx", "vy", "vz")):
                 out[f"true_{v}_m_s"][row] = true_v[j]
@@ -121,6 +124,7 @@ def synthetic_flight(
     state = np.where(tick < 0.5, "engaging", "route").astype(object)
     out["state"] = state
     out["phase"] = np.where(state == "route", "route", "").astype(object)
+    out["setpoint"] = np.where(state == "route", "track", "idle").astype(object)
     return out
 
 
@@ -199,6 +203,18 @@ def test_that_a_flight_of_known_dynamics_is_recovered(flight: dict[str, Any], so
     assert thrust.drag_identified
     assert thrust.drag_n_per_m_s == pytest.approx(vehicle.drag_n_per_m_s, rel=0.03)
     assert min(thrust.r_squared) > 0.9
+
+
+def test_that_the_autopilots_own_sample_times_are_used_where_the_log_has_them(flight: dict[str, Any]) -> None:
+    from dataclasses import replace
+
+    series = series_of(flight)
+    stamped = replace(series, euler_valid_t_s=flight["t_s"] - flight["att_age_ms"] / 1000.0)
+    # Stamps 10 ms later than the samples were taken read as a loop 10 ms slower to respond.
+    late = replace(series, euler_valid_t_s=flight["t_s"] - flight["att_age_ms"] / 1000.0 + 0.010)
+    delay = identify(stamped, 1.0).shared.delay_s
+    assert delay == pytest.approx(Vehicle().delay_s, abs=0.004)
+    assert identify(late, 1.0).shared.delay_s - delay == pytest.approx(0.010, abs=0.001)
 
 
 def test_that_a_flight_without_excitation_is_refused_naming_the_axes() -> None:
