@@ -255,26 +255,25 @@ def report_text(result: Identification, source: str, meta: dict[str, Any], colum
         if not f.identified:
             out.append(f"  {f.axis:<6}not identified: {f.reason}")
     s = result.shared
-    per = ", ".join(
-        f"{a} T {_pm(T, Ts, 4)} s, d {_pm(d, ds, 3)} (RMS {math.degrees(r):.2f} deg, VAF {v:.3f})"
-        for a, T, Ts, d, ds, r, v in zip(
-            s.axes,
-            s.time_constant_s,
-            s.time_constant_std_s,
-            s.damping,
-            s.damping_std,
-            s.rms_residual_rad,
-            s.vaf,
-            strict=True,
-        )
-    )
     out += [
         "",
         f"one delay for all axes (the config has one): {' and '.join(s.axes)} refitted together with a "
-        f"shared delay of {_pm(s.delay_s, s.delay_std_s, 1, 1000.0)} ms;",
-        f"  with it {per}",
-        "",
+        f"shared delay of {_pm(s.delay_s, s.delay_std_s, 1, 1000.0)} ms; with it:",
     ]
+    for a, T, Ts, d, ds, r, v in zip(
+        s.axes,
+        s.time_constant_s,
+        s.time_constant_std_s,
+        s.damping,
+        s.damping_std,
+        s.rms_residual_rad,
+        s.vaf,
+        strict=True,
+    ):
+        out.append(
+            f"  {a:<6}T {_pm(T, Ts, 4)} s, d {_pm(d, ds, 3)} (RMS {math.degrees(r):.2f} deg, VAF {v:.3f})"
+        )
+    out.append("")
     t = result.thrust
     drag = (
         f"drag {_pm(t.drag_n_per_m_s, t.drag_std_n_per_m_s, 3)} N/(m/s) at mass {t.mass_kg:g} kg"
