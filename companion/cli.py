@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "companion.commands.vehicle_sim",
     "companion.commands.camera_sim",
     "companion.commands.calibrate",
+    "companion.commands.identify",
 )
 
 
