@@ -160,6 +160,7 @@ class FlightCore:
         #: The newest measurements used (for the log and the camera's ambiguity resolution).
         self.latest_fix: PositionFix | None = None
         self.latest_attitude: AttitudeSample | None = None
+        self.latest_imu: ImuSample | None = None
         self._sigma_high_since: float | None = None
         self._was_landed = True
         self._airborne = False
@@ -215,6 +216,8 @@ class FlightCore:
         """Fuse what arrived, in validity-time order, and predict to ``t``; None before the filter starts."""
         if inp.attitude is not None:
             self.latest_attitude = inp.attitude
+        if inp.imu is not None:
+            self.latest_imu = inp.imu
         fixes = list(inp.fixes)
         ekf = self.ekf
         if ekf is not None and self._needs_restart(ekf):

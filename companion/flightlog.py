@@ -42,7 +42,9 @@ _E = ("roll", "pitch", "yaw")
 
 #: The columns of flight.csv, in order. ``t_s`` is when the tick ran (every value of the row refers to it),
 #: ``tick_s`` when it was due on the 100 Hz grid. String columns: ``state``, ``phase``, ``setpoint`` (what the
-#: setpoint was made of: none, idle, lift_off, track; companion.flight.SetpointKind).
+#: setpoint was made of: none, idle, lift_off, track; companion.flight.SetpointKind), ``px4_mode`` (PX4's
+#: mode as last reported). ``imu_f*`` is the newest IMU specific force (FLU body), ``truth_age_ms`` the age
+#: of the simulator truth sample the true_* columns were extrapolated from.
 COLUMNS: tuple[str, ...] = (
     "t_s",
     "tick_s",
@@ -73,8 +75,11 @@ COLUMNS: tuple[str, ...] = (
     "setpoint",
     "att_age_ms",
     "cpu_pct",
+    *(f"imu_f{a}_m_s2" for a in _XYZ),
+    "truth_age_ms",
+    "px4_mode",
 )
-_STRING_COLUMNS = {"state", "phase", "setpoint"}
+_STRING_COLUMNS = {"state", "phase", "setpoint", "px4_mode"}
 
 
 def _format(value: object) -> str:

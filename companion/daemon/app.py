@@ -310,7 +310,7 @@ class Daemon:
                 self._requests_dropped += 1
         if out.command is not None:
             self.link.send_setpoint(out.command, out.thrust_normalised)
-        self._log_row(now, due, lateness_s, out, work0)
+        self._log_row(now, due, lateness_s, out, work0, status.mode_name)
         return decision
 
     @property
@@ -397,7 +397,9 @@ class Daemon:
         # A snapshot: rows and events still queued here are written by the log's thread before it closes.
         self.log.info("flight log closing", directory=str(log.directory), **log.stats())
 
-    def _log_row(self, now: float, due: float, lateness_s: float, out: TickOutput, work0: float) -> None:
+    def _log_row(
+        self, now: float, due: float, lateness_s: float, out: TickOutput, work0: float, mode: str
+    ) -> None:
         log = self.flight_log
         if log is None:
             return
@@ -428,6 +430,7 @@ class Daemon:
                 pipeline = (sent - delivered) * 1000.0  # frame handed over -> command: what the daemon adds
             self.latest.fix_used_s = fix.t_s
         att = self.core.latest_attitude
+        imu = self.core.latest_imu
         w = tuple(x.disturbance_m_s2) if x is not None else nan3
         row = (
             now,
@@ -459,6 +462,9 @@ class Daemon:
             out.kind.value,
             (now - att.t_s) * 1000.0 if att is not None else math.nan,
             self._cpu_percent,
+            *(tuple(imu.specific_force_flu_m_s2) if imu is not None else nan3),
+            (now - truth.t_s) * 1000.0 if truth is not None else math.nan,
+            mode,
         )
         assert len(row) == len(COLUMNS)
         log.row(row)
