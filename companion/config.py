@@ -223,7 +223,7 @@ class DaemonFaultsConfig(Section, frozen=True):
 class DaemonConfig(Section, frozen=True):
     """Where the daemon keeps its socket, state and logs, and how it shuts down."""
 
-    control_socket: FilePath = "/run/companion/control.sock"
+    control_socket: FilePath = "/run/companion/control.sock"  # = control_socket.DEFAULT_SOCKET
     #: Permission bits of the control socket, octal string.
     socket_mode: Annotated[str, msgspec.Meta(pattern=r"^0?[0-7]{3}$")] = "0660"
     #: Group allowed on the control socket besides the daemon's own user and root (null: none).

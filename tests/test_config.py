@@ -107,3 +107,38 @@ def test_that_the_cli_exits_2_with_the_key_path_and_no_traceback(args: list[str]
 @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
 def test_that_every_shipped_config_loads(name: str) -> None:
     load_config(ROOT / "configs" / name)
+
+
+def test_that_the_operators_default_socket_is_the_daemons() -> None:
+    from companion.config import Config
+    from companion.daemon.control_socket import DEFAULT_SOCKET
+
+    assert Config().daemon.control_socket == DEFAULT_SOCKET
+
+
+def test_that_an_operator_command_loads_neither_scipy_nor_opencv() -> None:
+    # companion status is what an operator types on the Pi: it must not pay for the whole stack.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from companion import cli; cli.build_parser('status'); "
+        "print(sorted(m for m in ('scipy', 'cv2', 'matplotlib', 'numpy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_that_each_command_built_alone_has_the_options_of_the_full_parser() -> None:
+    import argparse
+
+    from companion import cli
+
+    def options(parser: argparse.ArgumentParser, name: str) -> set[str]:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        return {o for action in sub.choices[name]._actions for o in action.option_strings}
+
+    full = cli.build_parser()
+    for name in cli.COMMANDS:
+        assert options(cli.build_parser(name), name) == options(full, name), name
+        assert len(options(full, name)) > 1  # more than --help: the module registered its options

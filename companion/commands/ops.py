@@ -9,8 +9,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.config import load_config
-from companion.daemon.control_socket import request
 from companion.errors import CompanionError
 
 
@@ -47,11 +45,19 @@ def socket_path(args: argparse.Namespace) -> Path:
     """Return the control socket the CLI should talk to."""
     if getattr(args, "socket", None):
         return Path(args.socket)
+    if args.config is None and not args.overrides:
+        from companion.daemon.control_socket import DEFAULT_SOCKET
+
+        return Path(DEFAULT_SOCKET)
+    from companion.config import load_config  # only when the config must say where the socket is
+
     return Path(load_config(args.config, args.overrides).daemon.control_socket)
 
 
 def call(args: argparse.Namespace, payload: dict[str, Any]) -> dict[str, Any]:
     """Send a request; raise CompanionError with the daemon's message when it refuses."""
+    from companion.daemon.control_socket import request
+
     reply = request(socket_path(args), payload)
     if not reply.get("ok"):
         raise CompanionError(str(reply.get("error", "refused")))

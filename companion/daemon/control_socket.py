@@ -25,6 +25,9 @@ from typing import Any
 from companion.errors import CompanionError
 from companion.log import get_logger
 
+#: Where the daemon listens unless daemon.control_socket says otherwise.
+DEFAULT_SOCKET = "/run/companion/control.sock"
+
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
 COMMANDS = ("status", "start", "abort", "land", "mission.upload", "mission.show")
