@@ -135,6 +135,9 @@ class ControlConfig(Section, frozen=True):
 
     law: Literal["full_order", "paper"] = "full_order"
     rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=500.0)] = 100.0
+    #: Run an extra tick the moment a camera fix arrives (fused and acted on at once, not up to a period
+    #: later); the 100 Hz grid is not moved.
+    tick_on_fix: bool = True
     paper: PaperLawConfig = PaperLawConfig()
     full_order: FullOrderConfig = FullOrderConfig()
     limits: LimitsConfig = LimitsConfig()

@@ -32,6 +32,9 @@ def loop_figures(columns: dict[str, Any]) -> dict[str, float]:
     """Return the control loop's period jitter and lateness percentiles (ms) and latency median (ms)."""
     due = np.asarray(columns["tick_s"], dtype=np.float64)  # the grid time each tick was due
     t = np.asarray(columns["t_s"], dtype=np.float64)  # when it actually ran (the time its values refer to)
+    # Extra ticks (run the moment a camera fix arrived) carry no lateness: the grid's figures leave them out.
+    grid = np.isfinite(np.asarray(columns["lateness_ms"], dtype=np.float64))
+    due, t = due[grid], t[grid]
     out: dict[str, float] = {}
     if len(t) > 2:
         nominal = float(np.median(np.diff(due)))
@@ -40,7 +43,8 @@ def loop_figures(columns: dict[str, Any]) -> dict[str, float]:
         out["loop_jitter_p50_ms"] = _percentile(jitter, 50)
         out["loop_jitter_p90_ms"] = _percentile(jitter, 90)
         out["loop_jitter_p99_ms"] = _percentile(jitter, 99)
-        lateness = np.asarray(columns["lateness_ms"], dtype=np.float64)
+        lateness = np.asarray(columns["lateness_ms"], dtype=np.float64)[grid]
+        out["extra_ticks"] = float(np.sum(~grid))
         out["loop_lateness_p50_ms"] = _percentile(lateness, 50)
         out["loop_lateness_p99_ms"] = _percentile(lateness, 99)
         out["late_ticks_over_2ms"] = float(np.sum(lateness > 2.0))

@@ -105,6 +105,7 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
 control:
   law: full_order             # full_order (4th-order deviation equation through eq. 2) | paper (eq. 3-9)
   rate_hz: 100.0              # controller and setpoint rate, Hz (10-500)
+  tick_on_fix: true           # an extra tick the moment a camera fix arrives (used at once, not up to a period later); the grid stays
   paper:                      # eq. 3-4 gains per axis [x, y, z], 1/s; unstable on T = 0.17 s above alpha+k = 4.1
     k: [4.0, 4.0, 4.0]
     alpha: [4.0, 4.0, 4.0]

@@ -237,3 +237,40 @@ def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:
     assert decision.events[-1].endswith(
         "failsafe (CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms): land"
     )
+
+
+def test_that_a_wakeup_runs_an_extra_tick_at_once_and_leaves_the_grid_where_it_was() -> None:
+    import time
+
+    from companion.daemon.clock import Wakeup
+
+    async def run() -> list[tuple[bool, float, float]]:
+        clock = MonotonicClock()
+        wake = Wakeup()
+        out: list[tuple[bool, float, float]] = []
+        loop = asyncio.get_running_loop()
+        t0 = clock.now()
+        # A fix arrives 23 ms after the start: between the grid points at 20 and 30 ms.
+        loop.call_at(loop.time() + 0.023, wake.set)
+        async for tick in ticker_with(clock, 0.01, wake):
+            out.append((tick.extra, tick.now_s - t0, tick.due_s - t0))
+            if len(out) >= 6:
+                break
+        return out
+
+    def ticker_with(clock: MonotonicClock, period: float, wake: Wakeup):  # type: ignore[no-untyped-def]
+        from companion.daemon.clock import Ticker
+
+        return Ticker(clock, period, wakeup=wake)
+
+    t_start = time.monotonic()
+    ticks = asyncio.run(run())
+    assert time.monotonic() - t_start < 5.0
+    extras = [t for t in ticks if t[0]]
+    assert len(extras) == 1
+    _, ran_s, due_s = extras[0]
+    assert 0.023 <= ran_s < 0.023 + 0.05 and due_s == ran_s  # at once (host stalls aside), due when it ran
+    grid = [due - ticks[0][2] for extra, _, due in ticks if not extra]
+    # The grid is untouched: 0, 10, 20, 30, 40 ms from its start.
+    assert all(abs(d - round(d / 0.01) * 0.01) < 1e-9 for d in grid)
+    assert [round(d / 0.01) for d in grid] == [0, 1, 2, 3, 4]

@@ -34,7 +34,7 @@ from companion import __version__, frames
 from companion.channels import DropOldestQueue
 from companion.config import Config, control_law, flight_params, to_builtins
 from companion.control.command import AttitudeThrustCommand
-from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock
+from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock, Wakeup
 from companion.daemon.control_socket import ControlServer
 from companion.daemon.cpu import CpuMeter
 from companion.daemon.notify import Notifier
@@ -127,6 +127,8 @@ class Daemon:
         #: The last tick's verdict on the estimate ("": fit to fly on), for ``status``.
         self._problem = "no estimate yet"
         self.fixes: DropOldestQueue[PositionFix] = DropOldestQueue("fixes", 16)
+        #: A fix that arrives is used at once (an extra tick), not up to a control period later.
+        self._fix_wakeup = Wakeup() if config.control.tick_on_fix else None
         self.pending: list[Command] = []
         self.loop_stats = LoopStats()
         self.cpu = CpuMeter()
@@ -232,7 +234,7 @@ class Daemon:
         shutdown_deadline = math.inf
         next_watchdog = 0.0
         next_status = 0.0
-        async for tick in Ticker(self.clock, period):
+        async for tick in Ticker(self.clock, period, wakeup=self._fix_wakeup):
             work0 = time.perf_counter()
             self.loop_stats.record(tick)
             now = tick.now_s
@@ -241,7 +243,8 @@ class Daemon:
                 shutdown_sent = True
                 shutdown_deadline = now + self.config.daemon.shutdown_timeout_s
             cpu0 = time.thread_time()
-            decision = self._tick(now, tick.due_s, tick.lateness_s)
+            # An extra tick (a fix arrived) has no lateness of its own: NaN in the log keeps the grid's.
+            decision = self._tick(now, tick.due_s, math.nan if tick.extra else tick.lateness_s)
             self.cpu.add("tick", time.thread_time() - cpu0)
             if not ready_sent:
                 self.notifier.ready(f"state {decision.state.value}")
@@ -536,6 +539,8 @@ class Daemon:
                 if fix is not None:
                     self.fixes.put(fix)
                     self.link.forward_position_fix(fix)
+                    if self._fix_wakeup is not None:
+                        self._fix_wakeup.set()
         finally:
             await asyncio.to_thread(capture.stop)
 

@@ -64,13 +64,53 @@ class ManualClock:
 
 @dataclass(frozen=True)
 class Tick:
-    """One tick of the loop: its index on the grid, when it was due and how late it ran."""
+    """One tick of the loop: its index on the grid, when it was due and how late it ran.
+
+    An ``extra`` tick is one a :class:`Wakeup` called for between two grid points (a camera fix arrived:
+    use it now rather than up to a period later); it is due when it runs and does not move the grid.
+    """
 
     index: int
     due_s: float
     now_s: float
     lateness_s: float
     skipped: int
+    extra: bool = False
+
+
+class Wakeup:
+    """Lets another task cut the ticker's wait short, once per :meth:`set` (from the event loop's thread)."""
+
+    def __init__(self) -> None:
+        self._pending = False
+        self._fut: asyncio.Future[None] | None = None
+        self.count = 0
+
+    def set(self) -> None:
+        """Ask for an extra tick now."""
+        self._pending = True
+        self.count += 1
+        if self._fut is not None and not self._fut.done():
+            self._fut.set_result(None)
+
+    def take(self) -> bool:
+        """Return whether an extra tick was asked for since the last take (and clear it)."""
+        pending, self._pending = self._pending, False
+        return pending
+
+    async def wait(self, timeout_s: float) -> None:
+        """Return after ``timeout_s``, or as soon as :meth:`set` is called."""
+        if self._pending or timeout_s <= 0.0:
+            return
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[None] = loop.create_future()
+        self._fut = fut
+        handle = loop.call_later(timeout_s, lambda: None if fut.done() else fut.set_result(None))
+        try:
+            await fut
+        finally:
+            handle.cancel()
+            self._fut = None
 
 
 class LoopStats:
@@ -85,9 +125,13 @@ class LoopStats:
         self.ticks = 0
         self.late = 0
         self.skipped = 0
+        self.extra = 0
 
     def record(self, tick: Tick) -> None:
-        """Count one tick."""
+        """Count one tick (extra ticks are counted apart: they are due when they run)."""
+        if tick.extra:
+            self.extra += 1
+            return
         self.ticks += 1
         self.skipped += tick.skipped
         self._recent.append(tick.skipped)
@@ -130,6 +174,7 @@ class LoopStats:
             "ticks": float(self.ticks),
             "late_ticks": float(self.late),
             "skipped_ticks": float(self.skipped),
+            "extra_ticks": float(self.extra),
             "lateness_p50_ms": self._pct(self._lateness, 50) * ms,
             "lateness_p90_ms": self._pct(self._lateness, 90) * ms,
             "lateness_p99_ms": self._pct(self._lateness, 99) * ms,
@@ -139,13 +184,26 @@ class LoopStats:
 
 
 class Ticker:
-    """Ticks on the grid ``t0 + k * period`` (async iteration); a missed tick is skipped, not queued."""
+    """Ticks on the grid ``t0 + k * period`` (async iteration); a missed tick is skipped, not queued.
 
-    def __init__(self, clock: Clock, period_s: float, start_s: float | None = None) -> None:
+    With a ``wakeup``, a :meth:`Wakeup.set` during the wait yields an extra tick at once (``extra=True``)
+    and the grid goes on where it was.
+    """
+
+    def __init__(
+        self,
+        clock: Clock,
+        period_s: float,
+        start_s: float | None = None,
+        wakeup: Wakeup | None = None,
+        spin_window_s: float = 0.0015,
+    ) -> None:
         self.clock = clock
         self.period_s = period_s
         self._t0 = start_s
         self._k = 0
+        self.wakeup = wakeup
+        self._spin_window_s = spin_window_s
 
     def __aiter__(self) -> Ticker:
         return self
@@ -154,6 +212,12 @@ class Ticker:
         if self._t0 is None:
             self._t0 = self.clock.now()
         p = self.period_s
+        wake = self.wakeup
+        if wake is not None:
+            await wake.wait(self._t0 + self._k * p - self.clock.now() - self._spin_window_s)
+            if wake.take():
+                now = self.clock.now()
+                return Tick(index=self._k, due_s=now, now_s=now, lateness_s=0.0, skipped=0, extra=True)
         await self.clock.sleep_until(self._t0 + self._k * p)
         now = self.clock.now()
         # After a stall, run once for the latest grid point that is due; the ones before it are skipped.
