@@ -28,10 +28,18 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """Wall-clock monotonic time with a precise ``sleep_until`` (coarse sleep, then a short yielding spin)."""
+    """Wall-clock monotonic time with a precise ``sleep_until`` that does not burn the CPU.
+
+    asyncio's sleeps wake ~1 ms late (epoll's millisecond timeout, rounded up). Rather than sleep short and
+    spin out the last 1.5 ms (15 % of a core at 100 Hz, a lot on a Pi), the clock learns how late its
+    sleeps wake (an average of the overshoot, at most ``spin_window_s``), asks to wake that much early, and
+    yields in a short loop only for what is left (~0.1-0.3 ms).
+    """
 
     def __init__(self, spin_window_s: float = 0.0015) -> None:
         self.spin_window_s = spin_window_s
+        #: How late a coarse sleep wakes, learnt, s.
+        self.wake_bias_s = min(0.001, spin_window_s)
 
     def now(self) -> float:
         """Return time.monotonic(), s."""
@@ -39,9 +47,15 @@ class MonotonicClock:
 
     async def sleep_until(self, t_s: float) -> None:
         """Return within a fraction of a millisecond after ``t_s`` (host stalls aside)."""
-        coarse = t_s - time.monotonic() - self.spin_window_s
+        target = t_s - self.wake_bias_s
+        coarse = target - time.monotonic()
         if coarse > 0.0:
             await asyncio.sleep(coarse)
+            late = time.monotonic() - target
+            if late < 0.01:  # a host stall says nothing about the timer: leave the estimate alone
+                # Aim to wake 0.1 ms early: the overshoot itself does not depend on how early we aim.
+                bias = 0.9 * self.wake_bias_s + 0.1 * (late + 0.0001)
+                self.wake_bias_s = min(max(bias, 0.0), self.spin_window_s)
         while time.monotonic() < t_s:
             await asyncio.sleep(0)  # yield: other tasks run while we wait out the last part
 
