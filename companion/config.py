@@ -185,6 +185,11 @@ class ExecutiveConfig(Section, frozen=True):
     #: Taking off, the vehicle counts as in the air (tilt commanded, disturbance states restarted) once the
     #: estimate is this far above where it stood, m.
     lift_off_height_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.1
+    #: The loop counts as starved of CPU (failsafe) when, over its last 200 ticks (~2 s), more than this
+    #: fraction of the 100 Hz ticks was skipped (0.5: the law ran below 50 Hz) ...
+    starved_skipped_fraction: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.5
+    #: ... or the ticks' lateness p90 exceeded this, s (30 ms: commands three periods late).
+    starved_late_p90_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.03
     geofence: GeofenceConfig | None = None
     geofence_margin_m: NonNegative = 0.5
     land_confirm_timeout_s: Positive = 5.0

@@ -202,9 +202,11 @@ def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> Non
 
     assert run([(0.0005, 0)] * 200) == ""
     assert run([(0.0005, 0)] * 150 + [(0.1, 10)] + [(0.0005, 0)] * 49) == ""  # one 0.1 s host stall
-    assert run([(0.012, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 12.0 ms")
-    assert run([(0.001, 1)] * 200).startswith("CPU starvation: 200 of 400 ticks skipped")
-    assert run([(0.012, 0)] * 100) == ""  # not judged before ~2 s of ticks
+    # A busy machine where the law still runs at ~80 Hz, ticks 8 ms late (CI landed on it once): flown.
+    assert run([(0.008, 0)] * 156 + [(0.008, 1)] * 44) == ""
+    assert run([(0.035, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 35.0 ms")
+    assert run([(0.001, 2)] * 200).startswith("CPU starvation: 400 of 600 ticks skipped")
+    assert run([(0.035, 0)] * 100) == ""  # not judged before ~2 s of ticks
 
 
 def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:

@@ -288,7 +288,9 @@ class Daemon:
                 fixes=tuple(self.fixes.drain()),
                 imu=self.link.imu.take(),
                 commands=commands,
-                cpu_problem=self.loop_stats.starvation(),
+                cpu_problem=self.loop_stats.starvation(
+                    self.config.executive.starved_skipped_fraction, self.config.executive.starved_late_p90_s
+                ),
             )
         )
         decision = out.decision
