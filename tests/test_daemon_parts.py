@@ -6,8 +6,10 @@ import asyncio
 import itertools
 import socket
 import statistics
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.channels import DropOldestQueue, LatestMailbox
@@ -82,25 +84,47 @@ def test_that_the_ticker_skips_missed_ticks_instead_of_bursting() -> None:
     assert asyncio.run(run()) == [0, 1, 2, 5, 6]
 
 
-@pytest.mark.parametrize("_", range(1))
-def test_that_the_real_ticker_keeps_a_10ms_grid_without_drift(_: int) -> None:
-    async def run() -> tuple[list[float], LoopStats]:
+def test_that_the_real_ticker_wakes_on_a_10ms_grid_without_drift() -> None:
+    period_s = 0.01
+
+    async def run() -> tuple[float, list[float], LoopStats]:
         clock = MonotonicClock()
         stats = LoopStats()
-        due: list[float] = []
-        async for tick in ticker(clock, 0.01):
+        wakes: list[float] = []
+        start = time.monotonic()
+        async for tick in ticker(clock, period_s):
+            wakes.append(time.monotonic())  # when the tick reached us: read here, not taken from the tick
             stats.record(tick)
-            due.append(tick.due_s)
-            if tick.index >= 200:
+            if wakes[-1] - start >= 3.0:
                 break
-        return due, stats
+        return start, wakes, stats
 
-    due, stats = asyncio.run(run())
-    # The grid is absolute: tick k is due at start + k * 10 ms, whatever the lateness was.
-    assert all(abs((d - due[0]) - round((d - due[0]) / 0.01) * 0.01) < 1e-9 for d in due)
-    # Median lateness well under a millisecond (host stalls only show in the high percentiles).
-    assert stats.summary()["lateness_p50_ms"] < 1.0
-    assert statistics.median([b - a for a, b in itertools.pairwise(due)]) == pytest.approx(0.01)
+    start, wakes, stats = asyncio.run(run())
+    # The grid starts when the ticker is first awaited, microseconds after ``start``, and a tick is never
+    # delivered early, nor a period late (a later one is skipped then): so each wake lies in the slot of the
+    # grid point it was due at, and its phase in the slot is its lateness.
+    w = np.asarray(wakes) - start
+    slot = np.floor(w / period_s)
+    phase_ms = (w - slot * period_s) * 1000.0
+    delivered, skipped = len(w), int(slot[-1] - slot[0] + 1) - len(w)
+    # Half-second windows: the earliest wakes of each (their 10th percentile) show where the grid is. A loaded
+    # host makes wakes late, never early, so a drifting grid (a slow clock, a relative sleep) moves this lower
+    # edge while scheduling delays do not.
+    windows = [phase_ms[(w >= t) & (w < t + 0.5)] for t in np.arange(0.0, 3.0, 0.5)]
+    edge_ms = [float(np.percentile(x, 10)) for x in windows if len(x) >= 10]
+    print(
+        f"ticker: {delivered} ticks, {skipped} skipped (ticker counted {stats.skipped}); "
+        f"lateness p10/p50/p90 {np.percentile(phase_ms, 10):.2f} / {np.percentile(phase_ms, 50):.2f} / "
+        f"{np.percentile(phase_ms, 90):.2f} ms; window p10 {', '.join(f'{e:.2f}' for e in edge_ms)} ms"
+    )
+    assert len(edge_ms) >= 5 and max(edge_ms) < 0.5, edge_ms
+    # The typical wake is on time too (host stalls of ~0.1 s only make single wakes late).
+    assert np.percentile(phase_ms, 50) < 3.0
+    # A missed tick is skipped, not bunched: at most one tick per slot (a wake right at a slot's end can be
+    # read in the next one), and the ticker's own counts and lateness agree with what was measured.
+    assert np.count_nonzero(np.diff(slot) == 0) <= 2 and delivered >= 150
+    assert abs(stats.skipped - skipped) <= 2, (stats.skipped, skipped)
+    assert abs(stats.summary()["lateness_p50_ms"] - np.percentile(phase_ms, 50)) < 0.3
 
 
 def test_that_the_vehicle_time_model_fits_a_drifting_clock_from_delayed_messages() -> None:
