@@ -17,7 +17,7 @@ from link_helpers import free_udp_port, link_config, vehicle_sim
 
 from companion.config import load_config
 from companion.control.command import AttitudeThrustCommand
-from companion.link import CommandResult, create_link, running
+from companion.link import CommandResult, create_link, px4, running
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.mavlink_link import MavlinkLink
 from companion.link.serial import SerialTransport
@@ -197,7 +197,24 @@ async def test_that_losing_the_vehicle_is_detected_from_missing_heartbeats() -> 
 @pytest.mark.asyncio
 async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> None:
     truth_port = free_udp_port()
-    with vehicle_sim(truth_remote_port=truth_port) as (sim, _):
+    yaw_enu_rad = math.radians(30.0)  # 60 deg in NED
+    # Away from the origin on every axis, so that a swapped axis or a flipped sign cannot read as right.
+    start = {"start_position_m": (1.3, -2.1, 0.0), "start_yaw_deg": 30.0}
+    with vehicle_sim(truth_remote_port=truth_port, **start) as (sim, port):
+        link = MavlinkLink(link_config(port))
+        climb = AttitudeThrustCommand(0.0, 0.0, 0.0, yaw_enu_rad, 0.0)
+        async with running(link):
+            await link.wait_connected(5.0)
+            assert await link.arm() is CommandResult.ACCEPTED
+            await stream(link, 1.1, 0.6, climb)
+            assert await link.request_offboard() is CommandResult.ACCEPTED
+            await stream(link, 1.0, 0.6, climb)
+            # Hold (AUTO.LOITER) where it is; setpoints go on until PX4 switched, or the link would land.
+            held, _ = await asyncio.gather(link.set_mode(px4.AUTO_LOITER), stream(link, 0.5, 0.6, climb))
+            assert held is CommandResult.ACCEPTED
+        assert await wait_for(lambda: float(np.linalg.norm(sim.snapshot().velocity_ned_m_s)) < 0.02, 10.0)
+        snap = sim.snapshot()
+        assert snap.mode_name == "AUTO.LOITER" and np.all(np.abs(snap.position_ned_m) > 0.5), snap
         for rate, lo, hi in ((25.0, 15, 35), (100.0, 60, 130)):
             cfg = load_config(
                 overrides=[f"link.truth.listen=udpin:127.0.0.1:{truth_port}", f"link.truth.rate_hz={rate}"]
@@ -214,10 +231,13 @@ async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> 
             assert lo <= count <= hi, (rate, count)
             gt = rx.truth.peek()
             assert gt is not None and gt.time_usec == 0
-            snap = sim.snapshot()
-            assert np.allclose(
-                gt.position_m, [snap.position_ned_m[1], snap.position_ned_m[0], 0.0], atol=0.02
-            )
+            north, east, down = sim.snapshot().position_ned_m
+            # ENU from NED, written out here rather than taken from companion.frames: x east, y north, z up.
+            assert np.allclose(gt.position_m, [east, north, -down], atol=0.02), (gt.position_m, snap)
+            w, x, y, z = gt.attitude_wxyz
+            yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+            assert abs(math.remainder(yaw - yaw_enu_rad, math.tau)) < math.radians(1.0), math.degrees(yaw)
+            assert abs(math.remainder(snap.euler_frd_ned_rad[2] - math.radians(60.0), math.tau)) < 0.02
 
 
 @pytest.mark.asyncio
