@@ -1,5 +1,10 @@
 """A daemon (``companion run``) and a simulated vehicle (``companion vehicle-sim``) as real subprocesses on
-loopback UDP with free ports, a notify socket standing in for systemd, and the operator CLI."""
+loopback UDP with free ports, a notify socket standing in for systemd, and the operator CLI.
+
+The tests talk to the daemon's control socket from their own process (:meth:`SimRig.request`,
+:meth:`SimRig.poll`): a ``companion`` CLI process imports scipy and pymavlink, and one every 0.2 s kept about
+a core busy while the real-time flight it watched needed it. The CLI runs only where it is under test.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +22,8 @@ from typing import Any
 
 import yaml
 
+from companion.daemon.control_socket import request
+from companion.errors import CompanionError
 from companion.sim.realtime import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,23 +42,42 @@ def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
 
 
 class Notify:
-    """A datagram socket set as NOTIFY_SOCKET: collects what the daemon tells "systemd"."""
+    """A datagram socket set as NOTIFY_SOCKET: collects what the daemon tells "systemd".
+
+    A thread reads it all the time, as systemd does: the kernel queues only ``net.unix.max_dgram_qlen``
+    datagrams (10 by default), and a test that read only now and then lost the daemon's last ones.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
-        self.sock.setblocking(False)
+        self.sock.settimeout(0.05)
         self.messages: list[str] = []
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="notify-reader", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with self._lock:
+                self.messages.append(data.decode())
 
     def poll(self) -> list[str]:
-        while True:
-            try:
-                self.messages.append(self.sock.recv(4096).decode())
-            except BlockingIOError:
-                return self.messages
+        """Return every message received so far."""
+        with self._lock:
+            return list(self.messages)
 
     def close(self) -> None:
+        self._closed.set()
+        self._reader.join(1.0)
         self.sock.close()
 
 
@@ -153,51 +180,53 @@ class SimRig:
         return self
 
     def request(self, payload: dict[str, Any], timeout_s: float = 10.0) -> dict[str, Any]:
-        """Send one request to the daemon's socket in this process (cheaper than the CLI for polling)."""
-        from companion.daemon.control_socket import request
-
+        """Send one request to the daemon's socket from this process and return the reply."""
         return request(self.socket, payload, timeout_s)
 
     def poll(
         self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
     ) -> dict[str, Any]:
         """Return the first status (asked in-process every 0.1 s) for which ``predicate`` holds."""
-        return self._until(predicate, timeout_s, what, lambda: self.request({"cmd": "status"}), 0.1)
-
-    def _until(
-        self,
-        predicate: Callable[[dict[str, Any]], bool],
-        timeout_s: float,
-        what: str,
-        ask: Callable[[], dict[str, Any]],
-        period_s: float,
-    ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
             if self.socket.exists():
                 try:
-                    last = ask()
+                    last = self.status()
+                except (CompanionError, OSError):  # the daemon is starting, restarting or stopping
+                    pass
+                else:
                     if predicate(last):
                         return last
-                except Exception:  # the daemon may be starting or restarting
-                    pass
             assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()[-3000:]
-            time.sleep(period_s)
+            time.sleep(0.1)
         raise AssertionError(
             f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
             f"{self.daemon_text()[-3000:]}"
         )
 
-    def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
-        """Upload ``mission``, start it and return the status once the flight has ended."""
+    def status(self) -> dict[str, Any]:
+        """Return the daemon's status (asked in-process)."""
+        return self.request({"cmd": "status"})
+
+    def upload_and_start(self, mission: Path = SHORT_HOP) -> int:
+        """Upload ``mission`` and start it once the daemon is ready; return the flights completed before."""
         self.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
-        before = self.request({"cmd": "status"})["flights_completed"]
+        before: int = self.status()["flights_completed"]
         reply = self.request({"cmd": "mission.upload", "text": mission.read_text(), "name": mission.name})
         assert reply["ok"], reply
-        self.poll(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
+        self.poll(
+            lambda s: s.get("mission") is not None and s["state"] in ("ready", "done"),
+            40.0,
+            "the mission to load and the daemon to be ready",
+        )
         reply = self.request({"cmd": "start"})
         assert reply["ok"], reply
+        return before
+
+    def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Upload ``mission``, start it and return the status once the flight has ended."""
+        before = self.upload_and_start(mission)
         return self.poll(lambda s: s["flights_completed"] > before, timeout_s, "the flight to end")
 
     def kill_vehicle(self) -> None:
@@ -207,19 +236,8 @@ class SimRig:
         self.vehicle.wait()
 
     def ops(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+        """Run the operator CLI against this daemon (for tests of the CLI itself)."""
         return cli(*args, "--socket", str(self.socket), timeout=timeout)
-
-    def status(self) -> dict[str, Any]:
-        out = self.ops("status", "--json")
-        assert out.returncode == 0, out.stderr
-        data: dict[str, Any] = json.loads(out.stdout)
-        return data
-
-    def wait_for(
-        self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
-    ) -> dict[str, Any]:
-        """Return the first status (asked through the CLI, as an operator does) where ``predicate`` holds."""
-        return self._until(predicate, timeout_s, what, self.status, 0.2)
 
     def daemon_text(self) -> str:
         return self.daemon_log.read_text(errors="replace") if self.daemon_log.exists() else ""
@@ -236,14 +254,6 @@ class SimRig:
     def flight_dirs(self) -> list[Path]:
         root = self.log_dir / "flights"
         return sorted(root.iterdir()) if root.exists() else []
-
-    def upload_and_start(self, mission: Path = SHORT_HOP) -> None:
-        self.wait_for(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
-        up = self.ops("mission", "upload", str(mission))
-        assert up.returncode == 0, up.stderr
-        self.wait_for(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
-        go = self.ops("start")
-        assert go.returncode == 0, go.stderr
 
     def stop(self) -> None:
         for proc, sig in ((self.daemon, signal.SIGTERM), (self.vehicle, signal.SIGINT)):

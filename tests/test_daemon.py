@@ -1,7 +1,7 @@
 """The daemon end to end: real processes on loopback UDP, the real detector on rendered images.
 
-Each test starts ``companion vehicle-sim`` and ``companion run`` itself (free ports) and talks to the daemon
-through the operator CLI, as a user would.
+Each test starts ``companion vehicle-sim`` and ``companion run`` itself (free ports) and talks to the daemon's
+control socket from the test process; the operator CLI runs once, where its own refusal is under test.
 """
 
 from __future__ import annotations
@@ -87,28 +87,27 @@ def test_that_companion_sim_flies_a_mission_lands_and_reports(tmp_path: Path) ->
 
 
 def test_that_the_daemon_speaks_sd_notify_and_a_bad_mission_is_refused_without_harm(rig: SimRig) -> None:
-    rig.wait_for(lambda s: s["state"] in ("ready", "wait_estimator"), 40.0, "link up")
+    rig.poll(lambda s: s["state"] in ("ready", "wait_estimator"), 40.0, "link up")
     messages = rig.notify.poll()
     assert any(m.startswith("READY=1") for m in messages)
     time.sleep(2.5)
-    messages = rig.notify.poll()
+    messages = rig.notify.poll()[len(messages) :]  # what came in those 2.5 s
     assert sum(m == "WATCHDOG=1" for m in messages) >= 2, messages  # WATCHDOG_USEC 2 s: pet every second
     assert any(m.startswith("STATUS=") for m in messages)
 
     bad = rig.tmp / "bad.yaml"
     bad.write_text(SHORT_HOP.read_text().replace("speed_m_s: 0.4", "speed_m_s: -0.4"))
-    out = rig.ops("mission", "upload", str(bad))
+    out = rig.ops("mission", "upload", str(bad))  # the CLI's own check, before the daemon sees it
     assert out.returncode == 1 and "speed_m_s" in out.stderr and "Traceback" not in out.stderr
-    # The same refusal from the daemon itself, bypassing the CLI's own check:
-    from companion.daemon.control_socket import request
-
-    reply = request(rig.socket, {"cmd": "mission.upload", "text": bad.read_text()})
+    # The same refusal from the daemon itself, bypassing the CLI's check:
+    reply = rig.request({"cmd": "mission.upload", "text": bad.read_text()})
     assert reply["ok"] is False and "speed_m_s" in reply["error"]
     status = rig.status()
     assert status["mission"] is None and status["state"] in ("ready", "wait_estimator", "wait_link")
-    good = rig.ops("mission", "upload", str(SHORT_HOP))
-    assert good.returncode == 0 and "short-hop" in good.stdout
-    assert rig.ops("mission", "show").stdout.startswith("# A short hop")
+    good = rig.request({"cmd": "mission.upload", "text": SHORT_HOP.read_text(), "name": SHORT_HOP.name})
+    assert good["ok"] and good["name"] == "short-hop", good
+    shown = rig.request({"cmd": "mission.show"})
+    assert shown["ok"] and shown["text"] == SHORT_HOP.read_text()
 
     assert rig.daemon is not None
     rig.daemon.send_signal(signal.SIGTERM)
@@ -118,7 +117,7 @@ def test_that_the_daemon_speaks_sd_notify_and_a_bad_mission_is_refused_without_h
 
 def test_that_sigterm_mid_flight_lands_first_and_leaves_a_complete_log(rig: SimRig) -> None:
     rig.upload_and_start()
-    rig.wait_for(lambda s: s["state"] == "route", 40.0, "the route to start")
+    rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
     assert rig.daemon is not None
     rig.daemon.send_signal(signal.SIGTERM)
     assert rig.daemon.wait(40.0) == 0
@@ -136,7 +135,7 @@ def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_n
     rig: SimRig,
 ) -> None:
     rig.upload_and_start()
-    rig.wait_for(lambda s: s["state"] == "route", 40.0, "the route to start")
+    rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
     time.sleep(1.5)
     assert rig.daemon is not None
     rig.daemon.kill()  # SIGKILL: nothing is flushed or closed on the way out
@@ -149,7 +148,7 @@ def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_n
 
     before = len(rig.events())
     rig.start_daemon()  # what systemd's Restart=on-failure does
-    status = rig.wait_for(lambda s: s["state"] in ("ready", "wait_estimator", "wait_link"), 40.0, "restart")
+    status = rig.poll(lambda s: s["state"] in ("ready", "wait_estimator", "wait_link"), 40.0, "restart")
     assert status["previous_run"]["state"] == "route"
     time.sleep(3.0)
     status = rig.status()
