@@ -14,7 +14,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "companion"
-CORE = ["frames.py", "state.py", "dynamics.py", "planning", "estimation", "control", "executive.py"]
+CORE = [
+    "frames.py",
+    "state.py",
+    "dynamics.py",
+    "planning",
+    "estimation",
+    "control",
+    "executive.py",
+    "flight.py",
+    "messages.py",
+]
 ALLOWED_TOP = {
     "__future__",
     "numpy",
@@ -42,6 +52,8 @@ CORE_MODULES = {
     "companion.estimation",
     "companion.control",
     "companion.executive",
+    "companion.flight",
+    "companion.messages",
     "companion.errors",  # exceptions only: imports nothing
 }
 FORBIDDEN_AT_RUNTIME = [
@@ -124,6 +136,8 @@ def _imports(path: Path) -> list[str]:
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module == "companion":
+            names += [f"companion.{a.name}" for a in node.names]  # ``from companion import frames``
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.append(node.module)
     return names
