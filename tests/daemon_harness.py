@@ -28,6 +28,8 @@ from companion.sim.realtime import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
+#: Executive states with no flight in progress.
+IDLE_STATES = ("wait_link", "wait_estimator", "ready", "done")
 
 
 def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -225,9 +227,46 @@ class SimRig:
         return before
 
     def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
-        """Upload ``mission``, start it and return the status once the flight has ended."""
+        """Upload ``mission``, start it and return the status once the flight has ended.
+
+        A flight that ends without being counted (a start dropped before take-off, a failsafe that stopped
+        streaming) fails at once, with the reason, rather than at the timeout.
+        """
+        return self._fly(mission, timeout_s)[1]
+
+    def fly_watching(
+        self, mission: Path = SHORT_HOP, timeout_s: float = 120.0
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Fly ``mission`` as :meth:`fly`; return (the first status on the route, the status at the end)."""
+        route, status = self._fly(mission, timeout_s)
+        assert route is not None, f"the flight ended before its route: {status['last_outcome']}"
+        return route, status
+
+    def _fly(self, mission: Path, timeout_s: float) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+        log_start = self.daemon_log.stat().st_size
         before = self.upload_and_start(mission)
-        return self.poll(lambda s: s["flights_completed"] > before, timeout_s, "the flight to end")
+        route: list[dict[str, Any]] = []
+
+        def ended(s: dict[str, Any]) -> bool:
+            if s["state"] == "route" and not route:
+                route.append(s)
+            if s["flights_completed"] > before:
+                return True
+            # Back to idle, uncounted: the executive's own log line says whether the flight began and ended.
+            return s["state"] in IDLE_STATES and self._left_engaging_since(log_start)
+
+        status = self.poll(ended, timeout_s, "the flight to end")
+        assert status["flights_completed"] > before, (
+            f"no flight counted: back in {status['state']} ({status['reason']}), last outcome "
+            f"{status['last_outcome']!r}\n{self.daemon_text()[-3000:]}"
+        )
+        return (route[0] if route else None), status
+
+    def _left_engaging_since(self, offset: int) -> bool:
+        with self.daemon_log.open("rb") as f:
+            f.seek(offset)
+            text = f.read().decode(errors="replace")
+        return any(f'"transition": "{s} -> ' in text for s in ("engaging", "takeoff", "route", "failsafe"))
 
     def kill_vehicle(self) -> None:
         """SIGKILL the vehicle-sim (a crashed or power-cycled autopilot)."""

@@ -179,6 +179,13 @@ def _control_socket_garbage(rng: np.random.Generator) -> list[bytes]:
     return lines
 
 
+def _request_lines(data: bytes) -> int:
+    """Return how many requests the control socket reads in ``data``: each newline ends one, and a last
+    line without a newline is one when it holds more than whitespace."""
+    *full, tail = data.split(b"\n")
+    return len(full) + (1 if tail.strip() else 0)
+
+
 def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_leave_the_flight_flown(
     make_rig: Any,
 ) -> None:
@@ -195,18 +202,24 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
     rig = make_rig(
         link={"faults": faults}, daemon={"log_queue_rows": 200, "faults": {"log_write_delay_ms": 20.0}}
     )
-    rig.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
-    assert rig.request({"cmd": "mission.upload", "text": SHORT_HOP.read_text()})["ok"]
-    assert rig.request({"cmd": "start"})["ok"]
+    rig.upload_and_start(SHORT_HOP)
     rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
 
     # Hostile input while flying: the control socket, and datagrams from strangers on both UDP ports.
     rng = np.random.default_rng(11)
-    replies = [exchange(rig.socket, line) for line in _control_socket_garbage(rng)]
-    answered = [json.loads(r.splitlines()[0]) for r in replies if r.strip()]
-    # Every line got an answer: a clear error, or (for the one well-formed status with extra keys) a status.
-    assert all((a.get("ok") is False and a.get("error")) or "state" in a for a in answered), answered
-    assert len(answered) >= 70
+    lines = _control_socket_garbage(rng)
+    replies = [exchange(rig.socket, line).splitlines() for line in lines]
+    # One reply per request line (random bytes often hold several newlines); a request over the size limit
+    # is answered once and its connection closed.
+    wanted = [1 if len(line) > 1 << 20 else _request_lines(line) for line in lines]
+    pairs = enumerate(zip(replies, wanted, strict=True))
+    unanswered = [(i, len(r), n, lines[i][:40]) for i, (r, n) in pairs if len(r) != n]
+    assert not unanswered, f"not one reply per request (line, replies, requests, start): {unanswered}"
+    answered = [json.loads(reply) for r in replies for reply in r]
+    # Each answer is a clear error, but for the one well-formed status with extra keys: a status.
+    statuses = [a for a in answered if "state" in a]
+    assert len(statuses) == 1 and statuses[0]["ok"] is True, statuses
+    assert all(a.get("ok") is False and a.get("error") for a in answered if "state" not in a), answered
     errors = " | ".join(a.get("error", "") for a in answered)
     for expected in ("malformed request", "unknown command 'fly'", "aliases", "nested deeper", "larger than"):
         assert expected in errors, expected
@@ -283,18 +296,37 @@ CAMERA_WINDOWS = [
 ]
 
 
+def _fault_spans(flight: Path) -> list[tuple[float, float]]:
+    """Return (start, end) of each camera fault window from the flight's events, in the order they began."""
+    started: dict[str, list[float]] = {}
+    spans: list[tuple[float, float]] = []
+    for e in read_events(flight / "events.jsonl"):
+        words = str(e["event"]).split()
+        if words[:2] == ["camera", "fault"] and words[3] == "started":
+            started.setdefault(words[2], []).append(e["t_s"])
+        elif words[:2] == ["camera", "fault"] and words[3] == "ended":
+            spans.append((started[words[2]].pop(0), e["t_s"]))
+    return sorted(spans)
+
+
 def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on_prediction(
     make_rig: Any, tmp_path: Path
 ) -> None:
     mission = tmp_path / "fault-line.yaml"
     mission.write_text(FAULT_LINE)
     rig = make_rig(camera={"faults": {"relative_to": "route", "windows": CAMERA_WINDOWS}})
-    status = rig.fly(mission)
+    on_route, status = rig.fly_watching(mission)
     assert status["last_outcome"] == "route complete", _story(rig)
     flight = rig.flight_dirs()[-1]
     cols = _columns(flight)
     age = np.asarray(cols["fix_age_s"])
-    report: list[str] = []
+    # The frame rate the camera really kept over the flight (a loaded host renders fewer than the nominal
+    # 20 fps), from the daemon's counters: fix ages and fault counts are judged against it.
+    span_s = status["t_s"] - on_route["t_s"]
+    delivered = status["camera_faults"]["frames"] - on_route["camera_faults"]["frames"]
+    fps = delivered / span_s
+    fresh_s = 2.0 / fps + 0.05  # a fix is at most two frame periods and the detection old
+    report: list[str] = [f"camera {fps:.1f} fps"]
 
     def window(t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = _window_rows(cols, t0, t1)
@@ -302,7 +334,7 @@ def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on
 
     # A stray marker (id 7): ignored, fixes keep coming at the camera's rate.
     a, track, est = window(1.3, 2.0)
-    assert np.percentile(a, 90) < 0.15 and _rms(track) < 0.04
+    assert np.percentile(a, 90) < fresh_s and _rms(track) < 0.04
     # 2 s without any frame (under max_fix_age_s 2.5): flown on prediction (dead reckoning drifts ~0.2 m),
     # then the first fixes are accepted at once and the vehicle is back on the route within a second.
     a, track, est = window(2.0, 4.0)
@@ -310,7 +342,7 @@ def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on
     assert float(np.percentile(track, 95)) < 0.30 and float(np.percentile(est, 95)) < 0.30
     report.append(f"dropout 2 s: drift p95 {np.percentile(est, 95) * 1000:.0f} mm")
     a, track, est = window(4.3, 5.0)
-    assert np.percentile(a, 90) < 0.15 and float(np.percentile(est, 95)) < 0.03, "the estimate recovered"
+    assert np.percentile(a, 90) < fresh_s and float(np.percentile(est, 95)) < 0.03, "the estimate recovered"
     a, track, est = window(5.3, 6.0)
     assert float(np.percentile(track, 95)) < 0.06, "back on the route"
     # A frozen camera (the same image, fresh timestamps): refused, flown on prediction like a dropout.
@@ -329,14 +361,37 @@ def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on
     offered = _norm(cols, "fix", "true", _window_rows(cols, 8.95, 9.2))
     assert float(np.median(offered)) > 0.3, "the decoy really offered wrong positions"
     report.append(f"cut marker + decoy: est p95 {np.percentile(est, 95) * 1000:.0f} mm")
-    vision = status["vision"]
-    assert (
-        vision["frozen"] >= 15
-        and vision["duplicate_id"] >= 8
-        and vision["no_marker"] + vision["at_border"] >= 10
-    )
-    faults = status["camera_faults"]
-    assert faults["dropped"] >= 35 and faults["frozen"] >= 15 and faults["false_markers"] >= 30
+    # The windows happened where and as long as configured: each started at its first frame inside and
+    # ended at the first frame after (a frame period and a host stall late at most).
+    events_t = read_events(flight / "events.jsonl")
+    route_start = next(e["t_s"] for e in events_t if e["event"].endswith("at the route's start"))
+    for w, (t0, t1) in zip(CAMERA_WINDOWS, _fault_spans(flight), strict=True):
+        late_s = t0 - (route_start + w["start_s"])
+        assert 0.0 <= late_s <= 0.2 and abs((t1 - t0) - w["duration_s"]) <= 0.2, (w, late_s, t1 - t0)
+    # ... and held every frame the camera delivered in them (at the rate it kept); the vision thread took
+    # its share of the frames offered to it (the newest frame wins).
+    offered = delivered - (status["camera_faults"]["dropped"] - on_route["camera_faults"]["dropped"])
+    share = (status["vision"]["frames"] - on_route["vision"]["frames"]) / offered
+
+    def frames_in(kind: str, cut_s: float = 0.0) -> float:
+        return fps * (sum(w["duration_s"] for w in CAMERA_WINDOWS if w["kind"] == kind) - cut_s)
+
+    faults, vision = status["camera_faults"], status["vision"]
+    counted = {
+        "dropped": (faults["dropped"], frames_in("dropout")),
+        "frozen": (faults["frozen"], frames_in("freeze")),
+        "false markers": (faults["false_markers"], frames_in("false_marker")),
+        # Refused by the vision pipeline (a cut marker: but where the lone decoy stands in for it).
+        "frozen seen": (vision["frozen"], share * frames_in("freeze")),
+        "twins seen": (vision["duplicate_id"], share * fps * 0.5),
+        "cut seen": (vision["no_marker"] + vision["at_border"], share * frames_in("half_out_of_view", 0.3)),
+    }
+    report.append(f"vision took {share:.0%}")
+    for name, (count, expected) in counted.items():
+        assert count >= 0.8 * expected - 1, (name, count, expected, fps, share)
+        if not name.endswith("seen"):  # the vision counts include frames from before the flight
+            assert count <= 1.2 * expected + 1, (name, count, expected, fps)
+        report.append(f"{name} {count} of {expected:.1f}")
     events = _events(flight)
     assert sum(e.startswith("camera fault") for e in events) == 2 * len(CAMERA_WINDOWS)
     a, track, est = window(10.8, 12.3)
@@ -354,21 +409,32 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_pre
     assert status["last_outcome"].endswith(": land") and status["link"]["armed"] is False
     flight = rig.flight_dirs()[-1]
     cols = _columns(flight)
-    # Until the fix was 1 s old the route was flown on prediction, streaming setpoints...
-    rows = _window_rows(cols, 2.6, 3.45)
-    assert (
-        np.all(np.asarray(cols["stream"])[rows] == 1)
-        and float(np.max(np.asarray(cols["fix_age_s"])[rows])) > 0.8
-    )
-    assert float(np.percentile(_norm(cols, "true", "ref", rows), 95)) < 0.15
-    # ... then the failsafe asked PX4 to land (1 s after the last fix), and nothing asked for OFFBOARD again.
     transitions = [(e["t_s"], e["event"]) for e in read_events(flight / "events.jsonl")]
     start = next(t for t, e in transitions if e.endswith("at the route's start"))
+    dropout = next(t for t, e in transitions if e.startswith("camera fault dropout started"))
     failsafe = next(t for t, e in transitions if "failsafe (no camera fix" in e)
-    assert 0.9 <= failsafe - (start + 2.5) <= 1.4, failsafe - start
+    # Timed from what happened, not from the nominal camera rate: the dropout began at its first dropped
+    # frame (a frame period and a host stall after 2.5 s at most), and the last fix is the one the flight log
+    # holds at the failsafe (captured before the dropout, by a loaded camera maybe well before).
+    assert 0.0 <= dropout - (start + 2.5) <= 0.2, dropout - start
+    t_s, age = np.asarray(cols["t_s"]), np.asarray(cols["fix_age_s"])
+    last = np.flatnonzero(t_s < failsafe)[-1]
+    last_fix = float(t_s[last] - age[last])
+    assert dropout - 0.5 <= last_fix <= dropout, (last_fix - start, dropout - start)
+    # Until the fix was 1 s old the route was flown on prediction, streaming setpoints...
+    rows = (t_s >= dropout) & (t_s < failsafe)
+    assert np.count_nonzero(rows) >= 40 and np.all(np.asarray(cols["stream"])[rows] == 1)
+    assert float(np.percentile(_norm(cols, "true", "ref", rows), 95)) < 0.15
+    # ... then the failsafe asked PX4 to land once the fix was 1 s old (no sooner; later by a tick and a host
+    # stall at most), and nothing asked for OFFBOARD again.
+    assert 1.0 <= failsafe - last_fix <= 1.15, failsafe - last_fix
     after = [e for t, e in transitions if t > failsafe and e.startswith("request")]
     assert after and all(e.startswith("request land") for e in after), after
     assert any(e.endswith("landed and disarmed") for _, e in transitions)
+    print(
+        f"dropout -> failsafe: last fix {dropout - last_fix:.3f} s before the dropout, failsafe "
+        f"{failsafe - last_fix:.3f} s after it"
+    )
 
 
 def test_that_a_vehicle_restarted_mid_flight_is_handed_over_and_never_re_engaged(make_rig: Any) -> None:
