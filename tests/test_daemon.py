@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_harness import ROOT, SHORT_HOP, SimRig
+from daemon_harness import ROOT, SHORT_HOP, SimRig, cli
 
 from companion.flightlog import read_events, read_table
 from companion.report import make_report
@@ -157,3 +157,39 @@ def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_n
     after = rig.events()[before:]
     assert any(e.get("event") == "previous run ended during a flight; not resuming it" for e in after)
     assert not [e for e in after if e.get("event") == "autopilot request"], "no arm/OFFBOARD after a restart"
+
+
+def test_that_one_daemon_flies_two_missions_in_a_row_each_into_its_own_readable_log(rig: SimRig) -> None:
+    # The second mission flies the short hop back from where the first one landed.
+    there = "points: [[0.0, 0.0], [1.5, 0.0], [1.5, 0.5]]"
+    assert there in SHORT_HOP.read_text()
+    back = rig.tmp / "hop-back.yaml"
+    back.write_text(
+        SHORT_HOP.read_text()
+        .replace("name: short-hop", "name: hop-back")
+        .replace(there, "points: [[1.5, 0.5], [1.5, 0.0], [0.0, 0.0]]")
+    )
+    first = rig.fly(SHORT_HOP)
+    assert first["last_outcome"] == "route complete", first["last_outcome"]
+    assert first["flights_completed"] == 1 and first["link"]["armed"] is False
+    (log1,) = rig.flight_dirs()
+    second = rig.fly(back)
+    assert second["last_outcome"] == "route complete", second["last_outcome"]
+    assert second["flights_completed"] == 2 and second["link"]["armed"] is False
+    log1_again, log2 = rig.flight_dirs()
+    assert log1_again == log1 and log2 != log1
+    for log, mission in ((log1, SHORT_HOP), (log2, back)):
+        meta = json.loads((log / "meta.json").read_text())
+        assert meta["mission"] == mission.stem and meta["mission_text"] == mission.read_text(), log
+        events = [e["event"] for e in read_events(log / "events.jsonl")]
+        assert sum("at the route's start" in e for e in events) == 1, events  # one flight per log
+        assert events[-1].startswith("log closed"), events
+    # The second log starts after the first one ended, and holds only its own rows.
+    t1, t2 = read_table(log1 / "flight.csv")["t_s"], read_table(log2 / "flight.csv")["t_s"]
+    assert t2[0] > t1[-1] and np.all(np.diff(t2) > 0)
+    report = cli("report", str(log2))
+    assert report.returncode == 0, report.stderr
+    metrics = json.loads(report.stdout)
+    assert metrics["completed"] is True and metrics["rows"] == len(t2)
+    assert all((log2 / f).is_file() for f in ("metrics.json", "xy.png", "z.png", "errors.png"))
+    assert make_report(log1)["completed"] is True
