@@ -53,6 +53,8 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A camera fix younger than this means fixes are arriving (the estimate's sigma is then judged), s.
 FRESH_FIX_S = 0.5
+#: Zero-velocity updates while landed come at the camera's rate, not the loop's (an update costs a predict).
+ZERO_VELOCITY_PERIOD_S = 0.05
 
 
 class SetpointKind(enum.Enum):
@@ -120,6 +122,8 @@ class TickInput:
     #: The newest IMU sample, if one arrived.
     imu: ImuSample | None = None
     commands: tuple[Command, ...] = ()
+    #: The shell's verdict on its own loop ("" when it keeps its rate): see Observation.cpu_problem.
+    cpu_problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -161,6 +165,7 @@ class FlightCore:
         self._airborne = False
         #: The estimate's height where the vehicle last stood on the ground, m.
         self._ground_z_m: float | None = None
+        self._last_zero_velocity_s = -math.inf
 
     # --- the tick ------------------------------------------------------------------------------------
 
@@ -184,6 +189,7 @@ class FlightCore:
             fix_age_s=health.last_fix_age_s if health is not None else math.inf,
             position_m=None if state is None else state.position_m,
             yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
+            cpu_problem=inp.cpu_problem,
         )
         self.executive, decision = step(self.executive, obs, inp.commands, self.params.executive)
         if decision.reset_controller:
@@ -235,9 +241,10 @@ class FlightCore:
         if ekf.position_resets != self.position_resets_seen:
             self.position_resets_seen = ekf.position_resets
             notes.append("estimator re-locked onto the camera: fixes agreed on a line the prediction missed")
-        if self._zero_velocity(inp.autopilot):
+        if self._zero_velocity(inp.autopilot) and t - self._last_zero_velocity_s >= ZERO_VELOCITY_PERIOD_S:
             sigma = self.params.zero_velocity_sigma_m_s
             ekf.update_velocity(t, np.zeros(3), np.eye(3) * sigma**2)
+            self._last_zero_velocity_s = t
         ekf.predict(t)
         return ekf.state()
 
@@ -249,12 +256,11 @@ class FlightCore:
 
     def _needs_restart(self, ekf: ExtendedKalmanFilter) -> bool:
         """Return whether the filter must restart: not finite, or fixes refused in a row off the route."""
-        health = ekf.health()
-        if not health.finite:
+        if not ekf.finite():
             return True
         if self.executive.flight in (FlightState.TAKEOFF, FlightState.ROUTE):
             return False
-        return health.consecutive_position_rejections >= self.params.max_consecutive_rejections
+        return ekf.consecutive_position_rejections >= self.params.max_consecutive_rejections
 
     def _start_filter(self, fixes: list[PositionFix], notes: list[str]) -> ExtendedKalmanFilter | None:
         """Return the filter started at the newest fix with the latest attitude (velocity zero, P0), or None
