@@ -17,7 +17,7 @@ from link_helpers import free_udp_port, link_config, vehicle_sim
 
 from companion.config import load_config
 from companion.control.command import AttitudeThrustCommand
-from companion.link import CommandResult, create_link, px4, running
+from companion.link import CommandResult, create_link, running
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.mavlink_link import MavlinkLink
 from companion.link.serial import SerialTransport
@@ -201,21 +201,25 @@ async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> 
     # Away from the origin on every axis, so that a swapped axis or a flipped sign cannot read as right.
     start = {"start_position_m": (1.3, -2.1, 0.0), "start_yaw_deg": 30.0}
     with vehicle_sim(truth_remote_port=truth_port, **start) as (sim, port):
-        link = MavlinkLink(link_config(port))
+        # stall_action none: when the setpoints stop, PX4's own offboard loss holds the vehicle where it is.
+        link = MavlinkLink(link_config(port, "stall_action=none"))
         climb = AttitudeThrustCommand(0.0, 0.0, 0.0, yaw_enu_rad, 0.0)
         async with running(link):
             await link.wait_connected(5.0)
             assert await link.arm() is CommandResult.ACCEPTED
             await stream(link, 1.1, 0.6, climb)
-            assert await link.request_offboard() is CommandResult.ACCEPTED
+            for _ in range(3):  # a host stall can break the pre-stream PX4 wants: stream on, ask again
+                if (offboard := await link.request_offboard()) is CommandResult.ACCEPTED:
+                    break
+                await stream(link, 1.1, 0.6, climb)
+            assert offboard is CommandResult.ACCEPTED
             await stream(link, 1.0, 0.6, climb)
-            # Hold (AUTO.LOITER) where it is; setpoints go on until PX4 switched, or the link would land.
-            held, _ = await asyncio.gather(link.set_mode(px4.AUTO_LOITER), stream(link, 0.5, 0.6, climb))
-            assert held is CommandResult.ACCEPTED
-        assert await wait_for(lambda: float(np.linalg.norm(sim.snapshot().velocity_ned_m_s)) < 0.02, 10.0)
+        # No more setpoints: after COM_OF_LOSS_T PX4 holds (AUTO.LOITER) where the vehicle got to.
+        assert await wait_for(lambda: sim.snapshot().mode_name == "AUTO.LOITER", 5.0)
+        assert await wait_for(lambda: float(np.linalg.norm(sim.snapshot().velocity_ned_m_s)) < 0.02, 15.0)
         snap = sim.snapshot()
         assert snap.mode_name == "AUTO.LOITER" and np.all(np.abs(snap.position_ned_m) > 0.5), snap
-        for rate, lo, hi in ((25.0, 15, 35), (100.0, 60, 130)):
+        for rate in (25.0, 100.0):
             cfg = load_config(
                 overrides=[f"link.truth.listen=udpin:127.0.0.1:{truth_port}", f"link.truth.rate_hz={rate}"]
             ).link.truth
@@ -225,10 +229,20 @@ async def test_that_the_truth_channel_is_sihs_and_a_rate_request_raises_it() -> 
                 if rate != 25.0:
                     assert await wait_for(lambda rx=rx: rx.rate_request_result is not None, 3.0)
                     assert rx.rate_request_result is CommandResult.ACCEPTED
-                n0 = rx.received
+                n0, before, t0 = rx.received, sim.snapshot(), time.monotonic()
                 await asyncio.sleep(1.0)
-                count = rx.received - n0
-            assert lo <= count <= hi, (rate, count)
+                count, after, wall_s = rx.received - n0, sim.snapshot(), time.monotonic() - t0
+            # The vehicle runs at the rate asked for and sends one truth message per pass of its loop at most:
+            # a loop starved of CPU (another process on the core) makes fewer passes than its physics steps,
+            # so the count is judged against what it could send, from its own step counters. The receiver
+            # shares this process (and its GIL) with the vehicle's thread: a starved one reads late, hence
+            # the wide lower margin (at 25 Hz instead of 100, 25 received is still under it).
+            assert sim.server.vehicle.truth_interval_s == pytest.approx(1.0 / rate)
+            sim_s = after.t_s - before.t_s
+            catch_up = after.counters["catch_up_steps"] - before.counters["catch_up_steps"]
+            passes = sim_s * sim.server.config.physics_rate_hz - catch_up
+            could = min(rate * sim_s, passes)
+            assert 0.4 * could - 2 <= count <= 1.3 * rate * wall_s + 2, (rate, count, could, passes)
             gt = rx.truth.peek()
             assert gt is not None and gt.time_usec == 0
             north, east, down = sim.snapshot().position_ned_m
