@@ -1,6 +1,11 @@
 """A daemon (``companion run``), a simulated vehicle (``companion vehicle-sim``) and its camera
 (``companion camera-sim``) as real subprocesses on loopback UDP with free ports, a notify socket standing in
-for systemd, and the operator CLI."""
+for systemd, and the operator CLI.
+
+The tests talk to the daemon's control socket from their own process (:meth:`SimRig.request`,
+:meth:`SimRig.poll`): a ``companion`` CLI process imports scipy and pymavlink, and one every 0.2 s kept about
+a core busy while the real-time flight it watched needed it. The CLI runs only where it is under test.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,10 +23,14 @@ from typing import Any
 
 import yaml
 
+from companion.daemon.control_socket import request
+from companion.errors import CompanionError
 from companion.sim.realtime import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
+#: Executive states with no flight in progress.
+IDLE_STATES = ("wait_link", "wait_estimator", "ready", "done")
 
 
 def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -35,23 +45,42 @@ def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
 
 
 class Notify:
-    """A datagram socket set as NOTIFY_SOCKET: collects what the daemon tells "systemd"."""
+    """A datagram socket set as NOTIFY_SOCKET: collects what the daemon tells "systemd".
+
+    A thread reads it all the time, as systemd does: the kernel queues only ``net.unix.max_dgram_qlen``
+    datagrams (10 by default), and a test that read only now and then lost the daemon's last ones.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
-        self.sock.setblocking(False)
+        self.sock.settimeout(0.05)
         self.messages: list[str] = []
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="notify-reader", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while not self._closed.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with self._lock:
+                self.messages.append(data.decode())
 
     def poll(self) -> list[str]:
-        while True:
-            try:
-                self.messages.append(self.sock.recv(4096).decode())
-            except BlockingIOError:
-                return self.messages
+        """Return every message received so far."""
+        with self._lock:
+            return list(self.messages)
 
     def close(self) -> None:
+        self._closed.set()
+        self._reader.join(1.0)
         self.sock.close()
 
 
@@ -172,52 +201,91 @@ class SimRig:
         return self
 
     def request(self, payload: dict[str, Any], timeout_s: float = 10.0) -> dict[str, Any]:
-        """Send one request to the daemon's socket in this process (cheaper than the CLI for polling)."""
-        from companion.daemon.control_socket import request
-
+        """Send one request to the daemon's socket from this process and return the reply."""
         return request(self.socket, payload, timeout_s)
 
     def poll(
         self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
     ) -> dict[str, Any]:
         """Return the first status (asked in-process every 0.1 s) for which ``predicate`` holds."""
-        return self._until(predicate, timeout_s, what, lambda: self.request({"cmd": "status"}), 0.1)
-
-    def _until(
-        self,
-        predicate: Callable[[dict[str, Any]], bool],
-        timeout_s: float,
-        what: str,
-        ask: Callable[[], dict[str, Any]],
-        period_s: float,
-    ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
             if self.socket.exists():
                 try:
-                    last = ask()
+                    last = self.status()
+                except (CompanionError, OSError):  # the daemon is starting, restarting or stopping
+                    pass
+                else:
                     if predicate(last):
                         return last
-                except Exception:  # the daemon may be starting or restarting
-                    pass
             assert self.daemon is not None and self.daemon.poll() is None, self.daemon_text()[-3000:]
-            time.sleep(period_s)
+            time.sleep(0.1)
         raise AssertionError(
             f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
             f"{self.daemon_text()[-3000:]}"
         )
 
-    def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
-        """Upload ``mission``, start it and return the status once the flight has ended."""
+    def status(self) -> dict[str, Any]:
+        """Return the daemon's status (asked in-process)."""
+        return self.request({"cmd": "status"})
+
+    def upload_and_start(self, mission: Path = SHORT_HOP) -> int:
+        """Upload ``mission`` and start it once the daemon is ready; return the flights completed before."""
         self.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
-        before = self.request({"cmd": "status"})["flights_completed"]
+        before: int = self.status()["flights_completed"]
         reply = self.request({"cmd": "mission.upload", "text": mission.read_text(), "name": mission.name})
         assert reply["ok"], reply
-        self.poll(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
+        self.poll(
+            lambda s: s.get("mission") is not None and s["state"] in ("ready", "done"),
+            40.0,
+            "the mission to load and the daemon to be ready",
+        )
         reply = self.request({"cmd": "start"})
         assert reply["ok"], reply
-        return self.poll(lambda s: s["flights_completed"] > before, timeout_s, "the flight to end")
+        return before
+
+    def fly(self, mission: Path = SHORT_HOP, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Upload ``mission``, start it and return the status once the flight has ended.
+
+        A flight that ends without being counted (a start dropped before take-off, a failsafe that stopped
+        streaming) fails at once, with the reason, rather than at the timeout.
+        """
+        return self._fly(mission, timeout_s)[1]
+
+    def fly_watching(
+        self, mission: Path = SHORT_HOP, timeout_s: float = 120.0
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Fly ``mission`` as :meth:`fly`; return (the first status on the route, the status at the end)."""
+        route, status = self._fly(mission, timeout_s)
+        assert route is not None, f"the flight ended before its route: {status['last_outcome']}"
+        return route, status
+
+    def _fly(self, mission: Path, timeout_s: float) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+        log_start = self.daemon_log.stat().st_size
+        before = self.upload_and_start(mission)
+        route: list[dict[str, Any]] = []
+
+        def ended(s: dict[str, Any]) -> bool:
+            if s["state"] == "route" and not route:
+                route.append(s)
+            if s["flights_completed"] > before:
+                return True
+            # Back to idle, uncounted: the executive's own log line says whether the flight began and ended.
+            return s["state"] in IDLE_STATES and self._left_engaging_since(log_start)
+
+        status = self.poll(ended, timeout_s, "the flight to end")
+        assert status["flights_completed"] > before, (
+            f"no flight counted: back in {status['state']} ({status['reason']}), last outcome "
+            f"{status['last_outcome']!r}\n{self.daemon_text()[-3000:]}"
+        )
+        return (route[0] if route else None), status
+
+    def _left_engaging_since(self, offset: int) -> bool:
+        with self.daemon_log.open("rb") as f:
+            f.seek(offset)
+            text = f.read().decode(errors="replace")
+        return any(f'"transition": "{s} -> ' in text for s in ("engaging", "takeoff", "route", "failsafe"))
 
     def kill_vehicle(self) -> None:
         """SIGKILL the vehicle-sim (a crashed or power-cycled autopilot)."""
@@ -226,19 +294,8 @@ class SimRig:
         self.vehicle.wait()
 
     def ops(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+        """Run the operator CLI against this daemon (for tests of the CLI itself)."""
         return cli(*args, "--socket", str(self.socket), timeout=timeout)
-
-    def status(self) -> dict[str, Any]:
-        out = self.ops("status", "--json")
-        assert out.returncode == 0, out.stderr
-        data: dict[str, Any] = json.loads(out.stdout)
-        return data
-
-    def wait_for(
-        self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
-    ) -> dict[str, Any]:
-        """Return the first status (asked through the CLI, as an operator does) where ``predicate`` holds."""
-        return self._until(predicate, timeout_s, what, self.status, 0.2)
 
     def daemon_text(self) -> str:
         return self.daemon_log.read_text(errors="replace") if self.daemon_log.exists() else ""
@@ -255,14 +312,6 @@ class SimRig:
     def flight_dirs(self) -> list[Path]:
         root = self.log_dir / "flights"
         return sorted(root.iterdir()) if root.exists() else []
-
-    def upload_and_start(self, mission: Path = SHORT_HOP) -> None:
-        self.wait_for(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
-        up = self.ops("mission", "upload", str(mission))
-        assert up.returncode == 0, up.stderr
-        self.wait_for(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
-        go = self.ops("start")
-        assert go.returncode == 0, go.stderr
 
     def stop(self) -> None:
         for proc, sig in (
