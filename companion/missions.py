@@ -11,6 +11,7 @@ A mission file (``configs/missions/*.yaml``), version 1::
     max_normal_g: 0.3           # n, the largest normal acceleration on turns, g (> 0)
     max_normal_jerk_m_s3: 5.0   # optional: the largest rate of change of the normal acceleration, m/s^3
     accel_m_s2: 0.5             # tangential ramp 0 -> V and V -> 0, m/s^2; absent or 0: the paper's step
+    ramp_jerk_m_s3: 2.0         # optional: rate of rise and fall of the ramps' acceleration (S-curve), m/s^3
     hold_before_s: 3.0          # hold at the first point before moving, s
     hold_after_s: 3.0           # hold at the last point after stopping, s
     yaw: fixed                  # fixed (yaw_deg) | along_path (heading of the path)
@@ -89,6 +90,7 @@ class Mission(Section, frozen=True, kw_only=True):
     max_normal_g: Positive
     max_normal_jerk_m_s3: Positive | None = None
     accel_m_s2: NonNegative | None = None
+    ramp_jerk_m_s3: Positive | None = None
     hold_before_s: NonNegative = 0.0
     hold_after_s: NonNegative = 0.0
     yaw: Literal["fixed", "along_path"] = "fixed"
@@ -115,6 +117,7 @@ class Mission(Section, frozen=True, kw_only=True):
             altitude_m=self.altitude_m,
             max_normal_jerk_m_s3=self.max_normal_jerk_m_s3,
             accel_m_s2=self.accel_m_s2,
+            ramp_jerk_m_s3=self.ramp_jerk_m_s3,
             hold_before_s=self.hold_before_s,
             hold_after_s=self.hold_after_s,
             yaw_mode=YawMode(self.yaw),

@@ -36,6 +36,7 @@ def feasible_routes(draw: st.DrawFn) -> Route:
     normal_g = draw(st.floats(0.05, 1.0))
     jerk = draw(st.one_of(st.none(), st.floats(0.2, 50.0)))
     accel = draw(st.one_of(st.none(), st.just(0.0), st.floats(0.2, 3.0)))
+    ramp_jerk = draw(st.one_of(st.none(), st.floats(0.2, 20.0)))
     yaw = draw(st.sampled_from([YawMode.FIXED, YawMode.ALONG_PATH]))
     params = RouteParams(
         speed_m_s=speed,
@@ -43,6 +44,7 @@ def feasible_routes(draw: st.DrawFn) -> Route:
         altitude_m=draw(st.floats(0.5, 3.0)),
         max_normal_jerk_m_s3=jerk,
         accel_m_s2=accel,
+        ramp_jerk_m_s3=ramp_jerk,
         hold_before_s=draw(st.floats(0.0, 3.0)),
         hold_after_s=draw(st.floats(0.0, 3.0)),
         yaw_mode=yaw,
@@ -81,9 +83,13 @@ def route_a(**kw: object) -> Route:
 
 def boundary_times(route: Route) -> FloatArray:
     """Times at which some derivative of the reference jumps (piece ends, ramp switches, route ends)."""
-    law_t = [route.params.hold_before_s, route.params.hold_before_s + route.move_s]
-    ramp = route.params.ramp_time_s
+    p = route.params
+    law_t = [p.hold_before_s, p.hold_before_s + route.move_s]
+    ramp = p.ramp_time_s
     law_t += [law_t[0] + ramp, law_t[1] - ramp]
+    if p.ramp_jerk_m_s3 is not None:  # the S-curve's jerk switches
+        t1 = p.ramp_peak_accel_m_s2 / p.ramp_jerk_m_s3
+        law_t += [law_t[0] + t1, law_t[0] + ramp - t1, law_t[1] - t1, law_t[1] - ramp + t1]
     piece_t = [route.time_at_arc_length(p.start_s_m) for p in route.pieces]
     return np.array(law_t + piece_t)
 
@@ -369,7 +375,11 @@ def test_that_the_speed_is_v_on_the_route_outside_the_ramps(route: Route) -> Non
 @given(feasible_routes())
 def test_that_the_duration_is_the_length_over_v_plus_the_ramp_terms(route: Route) -> None:
     p = route.params
-    ramp = p.speed_m_s / p.accel_m_s2 if p.accel_m_s2 else 0.0
+    ramp = 0.0
+    if p.accel_m_s2:  # V / a, and a / j more on an S-curve whose acceleration reaches a = min(a, sqrt(V j))
+        j = p.ramp_jerk_m_s3
+        a = p.accel_m_s2 if j is None else min(p.accel_m_s2, math.sqrt(p.speed_m_s * j))
+        ramp = p.speed_m_s / a + (0.0 if j is None else a / j)
     assert route.move_s == pytest.approx(route.length_m / p.speed_m_s + ramp, rel=1e-12)
     assert route.duration_s == pytest.approx(p.hold_before_s + route.move_s + p.hold_after_s, rel=1e-12)
     end = route.sample(p.hold_before_s + route.move_s)
@@ -446,6 +456,36 @@ def test_that_the_step_start_jumps_to_v_and_the_ramp_does_not() -> None:
     assert ramp.move_s == pytest.approx(ramp.length_m / 0.4 + 0.8)
 
 
+def test_that_an_s_curve_ramp_raises_the_acceleration_at_the_ramp_jerk_and_never_steps_it() -> None:
+    ramp = route_a(ramp_jerk_m_s3=2.0)
+    # 0.25 s of jerk 2 to 0.5 m/s^2, 0.55 s at 0.5, 0.25 s back to 0: 1.05 s and 0.21 m per ramp.
+    assert ramp.params.ramp_time_s == pytest.approx(0.4 / 0.5 + 0.5 / 2.0, rel=1e-12)
+    assert ramp.params.ramp_distance_m == pytest.approx(0.5 * 0.4 * 1.05, rel=1e-12)
+    start, stop = 3.0, 3.0 + ramp.move_s
+    t = np.concatenate([np.linspace(2.5, 4.5, 2001), np.linspace(stop - 1.5, stop + 0.5, 2001)])
+    m = ramp.sample_many(t)
+    # Route A starts along +x and ends along -y: tangential acceleration and jerk.
+    a = np.where(t < 5.0, m.acceleration_m_s2[:, 0], -m.acceleration_m_s2[:, 1])
+    j = np.where(t < 5.0, m.jerk_m_s3[:, 0], -m.jerk_m_s3[:, 1])
+    assert np.max(np.abs(a)) == pytest.approx(0.5, rel=1e-12)
+    assert np.max(np.abs(j)) == pytest.approx(2.0, rel=1e-12)
+    # Continuous acceleration: no step between samples 1 ms apart (a trapezoid steps by 0.5).
+    assert np.max(np.abs(np.diff(a))) <= 2.0 * 1e-3 * (1 + 1e-9)
+    np.testing.assert_allclose(ramp.sample(start + 0.1).jerk_m_s3, [2.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ramp.sample(start + 0.5).acceleration_m_s2, [0.5, 0.0, 0.0], atol=1e-12)
+    # Braking: the deceleration rises at the jerk, holds, and falls back to 0 at the stop.
+    np.testing.assert_allclose(ramp.sample(stop - 1.0).jerk_m_s3, [0.0, 2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ramp.sample(stop - 0.5).acceleration_m_s2, [0.0, 0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ramp.sample(stop - 0.1).jerk_m_s3, [0.0, -2.0, 0.0], atol=1e-12)
+    assert np.linalg.norm(ramp.sample(start + 1.05).velocity_m_s) == pytest.approx(0.4, rel=1e-12)
+    assert ramp.time_at_arc_length(0.21) == pytest.approx(start + 1.05, abs=1e-9)
+    assert ramp.time_at_arc_length(2.0 * 0.25**3 / 6.0) == pytest.approx(start + 0.25, abs=1e-9)
+    # A jerk too low to reach the acceleration before V: a triangle peaking at sqrt(V j).
+    slow = route_a(ramp_jerk_m_s3=0.25)
+    assert slow.params.ramp_peak_accel_m_s2 == pytest.approx(math.sqrt(0.4 * 0.25), rel=1e-12)
+    assert slow.params.ramp_time_s == pytest.approx(2.0 * math.sqrt(0.4 / 0.25), rel=1e-12)
+
+
 def test_that_yaw_along_the_path_follows_the_heading() -> None:
     route = route_a(yaw_mode=YawMode.ALONG_PATH)
     assert route.sample(0.0).yaw_rad == 0.0
@@ -493,6 +533,7 @@ def test_that_bad_points_are_refused_with_a_message_naming_the_point(
         ({"max_normal_g": 0.0}, "max_normal_g: must be > 0"),
         ({"max_normal_jerk_m_s3": -2.0}, "max_normal_jerk_m_s3: must be > 0, got -2"),
         ({"accel_m_s2": -0.5}, "accel_m_s2: must be >= 0"),
+        ({"ramp_jerk_m_s3": 0.0}, "ramp_jerk_m_s3: must be > 0"),
         ({"speed_m_s": math.nan}, "speed_m_s: must be a finite number"),
         ({"hold_before_s": -1.0}, "hold_before_s: must be >= 0"),
     ],
@@ -533,6 +574,24 @@ def test_that_a_ramp_that_does_not_fit_beside_the_first_corner_is_refused() -> N
     plan_route(points, RouteParams(**{**PARAMS.__dict__, "accel_m_s2": a_min * 1.001}))
     # The paper's step needs no room.
     plan_route(points, RouteParams(**{**PARAMS.__dict__, "accel_m_s2": 0.0}))
+
+
+def test_that_an_s_curve_ramp_that_does_not_fit_says_what_acceleration_or_jerk_would() -> None:
+    # 0.19 m beside the corner's 0.1017 m set-back: the S-curve needs 0.21 m (0.4 (0.8 + 0.25) / 2), the
+    # trapezoid 0.16 m, and no acceleration can take the S-curve under V sqrt(V / j) = 0.179 m.
+    points = [(0.0, 0.0), (0.29, 0.0), (0.29, 2.0), (3.0, 2.0)]
+    params = RouteParams(**{**PARAMS.__dict__, "ramp_jerk_m_s3": 2.0})
+    with pytest.raises(MissionError) as exc:
+        plan_route(points, params)
+    text = str(exc.value)
+    assert "start ramp 0.21 m" in text
+    a_min = float(text.split("accel_m_s2 >= ")[1].split(",")[0])
+    j_min = float(text.split("ramp_jerk_m_s3 >= ")[1].split(",")[0])
+    plan_route(points, RouteParams(**{**params.__dict__, "accel_m_s2": a_min * 1.001}))
+    plan_route(points, RouteParams(**{**params.__dict__, "ramp_jerk_m_s3": j_min * 1.001}))
+    for worse in ({"accel_m_s2": a_min * 0.99}, {"ramp_jerk_m_s3": j_min * 0.99}):
+        with pytest.raises(MissionError):
+            plan_route(points, RouteParams(**{**params.__dict__, **worse}))
 
 
 def test_that_a_jerk_limited_corner_that_no_g_can_fit_says_so() -> None:

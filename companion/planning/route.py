@@ -2,13 +2,14 @@
 
 ``plan_route(points, params)`` turns the turning points into pieces (line, clothoid, arc; see
 :mod:`companion.planning.euler_spiral` for each corner's shape) and a time law (hold, optional tangential
-ramp 0 -> V, cruise at V, ramp V -> 0, hold), and returns a :class:`Route`: a
+ramp 0 -> V, cruise at V, ramp V -> 0, hold; a ramp's acceleration steps to ``accel_m_s2``, or, with
+``ramp_jerk_m_s3``, rises to it at that rate: an S-curve), and returns a :class:`Route`: a
 :class:`~companion.planning.reference.ReferenceTrajectory` sampled exactly, from closed forms and the Fresnel
 integrals, with no numerical differentiation.
 
 Along a plane curve with unit tangent t(theta), normal n = t rotated +90 deg, curvature kappa, sharpness
 sigma = dkappa/ds (piecewise constant), arc length s(t) with speed s' and tangential acceleration s''
-(piecewise constant, so s''' = 0 between its switches), the Frenet-Serret formulas give
+(constant off the ramps, so s''' = 0 there), the Frenet-Serret formulas give
 ``dt/dt = s' kappa n``, ``dn/dt = -s' kappa t``, ``dkappa/dt = s' sigma`` and hence
 
     p'    = s' t
@@ -16,7 +17,8 @@ sigma = dkappa/ds (piecewise constant), arc length s(t) with speed s' and tangen
     p'''  = -s'^3 kappa^2 t + (3 s' s'' kappa + s'^3 sigma) n
     p'''' = -(6 s'^2 s'' kappa^2 + 3 s'^4 kappa sigma) t + (3 s''^2 kappa + 6 s'^2 s'' sigma - s'^4 kappa^3) n
 
-The ramps lie on the first and last straights (kappa = 0), where p'' = s'' t and jerk and snap vanish.
+The ramps lie on the first and last straights (kappa = 0), where p'' = s'' t, p''' = s''' t (0 on the
+trapezoid, +-j on an S-curve's jerk phases) and the snap vanishes between the ramp's switches.
 Yaw is fixed, or along the path: heading theta, rate s' kappa, acceleration s'' kappa + s'^2 sigma.
 """
 
@@ -78,6 +80,8 @@ class RouteParams:
     max_normal_jerk_m_s3: float | None = None
     #: Tangential acceleration of the start and stop ramps, m/s^2; None or 0 for the paper's 0 -> V step.
     accel_m_s2: float | None = None
+    #: Rate at which a ramp's acceleration rises and falls, m/s^3 (an S-curve); None: it steps (trapezoid).
+    ramp_jerk_m_s3: float | None = None
     hold_before_s: float = 0.0
     hold_after_s: float = 0.0
     yaw_mode: YawMode = YawMode.FIXED
@@ -102,20 +106,31 @@ class RouteParams:
         return self.accel_m_s2 is not None and self.accel_m_s2 > 0.0
 
     @property
-    def ramp_distance_m(self) -> float:
-        """Return the distance each ramp takes, V^2 / (2 a) (0 for a step), m."""
+    def ramp_peak_accel_m_s2(self) -> float:
+        """Return the largest tangential acceleration of the ramps, m/s^2 (0 for a step).
+
+        ``accel_m_s2``, or ``sqrt(V j)`` when the ramp jerk j brings the speed to V before the acceleration
+        gets there.
+        """
         if not self.ramped:
             return 0.0
         assert self.accel_m_s2 is not None
-        return self.speed_m_s**2 / (2.0 * self.accel_m_s2)
+        j = self.ramp_jerk_m_s3
+        return self.accel_m_s2 if j is None else min(self.accel_m_s2, math.sqrt(self.speed_m_s * j))
+
+    @property
+    def ramp_distance_m(self) -> float:
+        """Return the distance each ramp takes, V t_ramp / 2 (V^2 / 2a on the trapezoid; 0 for a step), m."""
+        return 0.5 * self.speed_m_s * self.ramp_time_s
 
     @property
     def ramp_time_s(self) -> float:
-        """Return the time each ramp takes, V / a (0 for a step), s."""
-        if not self.ramped:
+        """Return the time each ramp takes, s: V / a, plus a / j with a ramp jerk j (0 for a step)."""
+        a = self.ramp_peak_accel_m_s2
+        if a == 0.0:
             return 0.0
-        assert self.accel_m_s2 is not None
-        return self.speed_m_s / self.accel_m_s2
+        j = self.ramp_jerk_m_s3
+        return self.speed_m_s / a + (0.0 if j is None else a / j)
 
 
 @dataclass(frozen=True)
@@ -200,7 +215,13 @@ def _fmt_xy(p: FloatArray | tuple[float, float]) -> str:
 
 @dataclass(frozen=True)
 class _TimeLaw:
-    """Arc length s(t) of the target: hold, ramp up, cruise, ramp down, hold."""
+    """Arc length s(t) of the target: hold, ramp up, cruise, ramp down, hold.
+
+    A ramp takes the speed from 0 to V in ``ramp_s``: at ``accel_m_s2`` throughout (``jerk_m_s3`` 0: the
+    trapezoid), or as an S-curve whose acceleration rises at ``jerk_m_s3`` to ``accel_m_s2``, holds, and falls
+    back to 0. Either way the speed is antisymmetric about V/2 at mid-ramp, so a ramp covers ``V ramp_s / 2``;
+    the stop ramp is the start ramp mirrored in time.
+    """
 
     hold_before_s: float
     move_s: float
@@ -208,37 +229,81 @@ class _TimeLaw:
     accel_m_s2: float
     speed_m_s: float
     length_m: float
+    jerk_m_s3: float = 0.0
 
-    def scalar(self, t: float) -> tuple[int, float, float, float]:
-        """Return (phase code, s, s', s'') at time t."""
+    def _ramp(self, tau: float) -> tuple[float, float, float, float]:
+        """Return (s, s', s'', s''') at ``tau`` in [0, ramp_s] into the start ramp."""
+        a, V, j, tr = self.accel_m_s2, self.speed_m_s, self.jerk_m_s3, self.ramp_s
+        if j == 0.0:
+            return 0.5 * a * tau * tau, a * tau, a, 0.0
+        t1 = a / j  # the length of each jerk phase
+        if tau < t1:
+            return j * tau**3 / 6.0, 0.5 * j * tau * tau, j * tau, j
+        r = tr - tau
+        if r < t1:  # the first jerk phase turned about (tr/2, V/2)
+            return 0.5 * V * tr - V * r + j * r**3 / 6.0, V - 0.5 * j * r * r, j * r, -j
+        u = tau - t1
+        return a * t1 * t1 / 6.0 + 0.5 * a * t1 * u + 0.5 * a * u * u, 0.5 * a * t1 + a * u, a, 0.0
+
+    def scalar(self, t: float) -> tuple[int, float, float, float, float]:
+        """Return (phase code, s, s', s'', s''') at time t."""
         # Phases are decided on t itself (not t - hold) so that t == end is after the route, exactly.
         end = self.hold_before_s + self.move_s
         if t < self.hold_before_s:
-            return 0, 0.0, 0.0, 0.0
+            return 0, 0.0, 0.0, 0.0, 0.0
         if t >= end:
-            return 2, self.length_m, 0.0, 0.0
+            return 2, self.length_m, 0.0, 0.0, 0.0
         tau = t - self.hold_before_s
-        a, V, tr = self.accel_m_s2, self.speed_m_s, self.ramp_s
+        V, tr = self.speed_m_s, self.ramp_s
         if tau < tr:
-            return 1, 0.5 * a * tau * tau, a * tau, a
+            s, v, a, j = self._ramp(tau)
+            return 1, s, v, a, j
         r = end - t
         if r < tr:
-            return 1, self.length_m - 0.5 * a * r * r, a * r, -a
-        return 1, 0.5 * V * tr + V * (tau - tr), V, 0.0
+            s, v, a, j = self._ramp(r)
+            return 1, self.length_m - s, v, -a, j
+        return 1, 0.5 * V * tr + V * (tau - tr), V, 0.0, 0.0
 
-    def vector(self, t: FloatArray) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray]:
-        """Return (phase codes, s, s', s'') at each time of ``t``.
+    def _ramp_vector(self, tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Return (s, s', s'', s''') at each ``tau`` in [0, ramp_s] into an S-curve start ramp."""
+        a, V, j, tr = self.accel_m_s2, self.speed_m_s, self.jerk_m_s3, self.ramp_s
+        t1 = a / j
+        first, last = tau < t1, tau > tr - t1
+        r, u = tr - tau, tau - t1
+        middle = a * t1 * t1 / 6.0 + 0.5 * a * t1 * u + 0.5 * a * u * u
+        s = np.where(first, j * tau**3 / 6.0, np.where(last, 0.5 * V * tr - V * r + j * r**3 / 6.0, middle))
+        sd = np.where(first, 0.5 * j * tau * tau, np.where(last, V - 0.5 * j * r * r, 0.5 * a * t1 + a * u))
+        sdd = np.where(first, j * tau, np.where(last, j * r, a))
+        sddd = np.where(first, j, np.where(last, -j, 0.0))
+        return s, sd, sdd, sddd
 
-        Branch-free: with ``tau1 = clip(tau, 0, tr)``, ``tau2 = clip(tau - tr, 0, move - 2 tr)`` and
-        ``tau3 = clip(tau - (move - tr), 0, tr)``, ``s = a tau1^2 / 2 + V tau2 + V tau3 - a tau3^2 / 2`` and
-        ``s' = a (tau1 - tau3)`` (V tau2 alone for the step).
+    def vector(
+        self, t: FloatArray
+    ) -> tuple[npt.NDArray[np.int8], FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Return (phase codes, s, s', s'', s''') at each time of ``t``.
+
+        The trapezoid branch-free: with ``tau1 = clip(tau, 0, tr)``, ``tau2 = clip(tau - tr, 0, move - 2 tr)``
+        and ``tau3 = clip(tau - (move - tr), 0, tr)``, ``s = a tau1^2 / 2 + V tau2 + V tau3 - a tau3^2 / 2``
+        and ``s' = a (tau1 - tau3)`` (V tau2 alone for the step).
         """
         end = self.hold_before_s + self.move_s
         a, V, tr, move = self.accel_m_s2, self.speed_m_s, self.ramp_s, self.move_s
         after = t >= end
         phase = (t >= self.hold_before_s).view(np.int8) + after.view(np.int8)
         tau = np.where(after, move, t - self.hold_before_s)  # t == end is after the route, exactly
-        if tr > 0.0:
+        sddd = np.zeros_like(t)
+        if tr > 0.0 and self.jerk_m_s3 > 0.0:
+            up = tau < tr
+            down = ~up & (tau > move - tr)
+            s_up, v_up, a_up, j_up = self._ramp_vector(np.clip(tau, 0.0, tr))
+            s_dn, v_dn, a_dn, j_dn = self._ramp_vector(np.clip(move - tau, 0.0, tr))
+            s = np.where(up, s_up, np.where(down, self.length_m - s_dn, 0.5 * V * tr + V * (tau - tr)))
+            sd = np.where(up, v_up, np.where(down, v_dn, V))
+            sdd = np.where(up, a_up, np.where(down, -a_dn, 0.0))
+            sddd = np.where(up, j_up, np.where(down, j_dn, 0.0))
+            still = (tau < 0.0) | after
+            sd[still], sdd[still], sddd[still] = 0.0, 0.0, 0.0
+        elif tr > 0.0:
             tau1 = np.clip(tau, 0.0, tr)
             tau2 = np.clip(tau - tr, 0.0, move - 2.0 * tr)
             tau3 = np.clip(tau - (move - tr), 0.0, tr)
@@ -251,7 +316,20 @@ class _TimeLaw:
             sd = V * (phase == 1)
             sdd = np.zeros_like(t)
         s = np.where(after, self.length_m, s)
-        return phase, s, sd, sdd
+        return phase, s, sd, sdd, sddd
+
+    def ramp_time_at(self, s: float) -> float:
+        """Return the time into the start ramp (s) at which it has covered ``s`` (0 <= s <= V ramp_s / 2)."""
+        if self.jerk_m_s3 == 0.0:
+            return math.sqrt(2.0 * s / self.accel_m_s2)
+        lo, hi = 0.0, self.ramp_s
+        for _ in range(60):  # bisection: s(tau) increases along the ramp
+            mid = 0.5 * (lo + hi)
+            if self._ramp(mid)[0] < s:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
 
 
 # --- the route ---------------------------------------------------------------------------------------
@@ -368,10 +446,11 @@ class Route:
     def sample(self, t_s: float) -> ReferenceSample:
         """Return the target at ``t_s`` (clamped to [0, duration_s]): p, v, a, jerk, snap (ENU) and yaw."""
         t = min(max(float(t_s), 0.0), self.duration_s)
-        code, s, v, acc = self._law.scalar(t)
+        code, s, v, acc, jerk_t = self._law.scalar(t)
         x, y, th, k, sg = self._geometry_scalar(s)
         ct, st = math.cos(th), math.sin(th)
         vT, aT, aN, jT, jN, sT, sN = _frenet(k, sg, v, acc)
+        jT += jerk_t  # s''' t: only on the ramps, which lie on straights (module doc)
         z = self.params.altitude_m
         if self.params.yaw_mode is YawMode.ALONG_PATH:
             yaw, yaw_rate, yaw_accel = _wrap(th), v * k, acc * k + v * v * sg
@@ -397,7 +476,7 @@ class Route:
         """
         t = np.clip(np.atleast_1d(np.asarray(t_s, dtype=np.float64)), 0.0, self.duration_s)
         n = len(t)
-        phase, s, v, acc = self._law.vector(t)
+        phase, s, v, acc, jerk_t = self._law.vector(t)
         x, y, th, ct, st, k, sg, curved = self._evaluate(s)
         # Vectors are built as (3, N) rows (contiguous writes) and handed out as (N, 3) views.
         position = np.empty((3, n))
@@ -410,13 +489,17 @@ class Route:
         np.multiply(acc, st, out=acceleration[1])
         jerk = np.zeros((3, n))
         snap = np.zeros((3, n))
+        if self._law.jerk_m_s3 > 0.0:  # s''' t on the ramps (straights)
+            np.multiply(jerk_t, ct, out=jerk[0])
+            np.multiply(jerk_t, st, out=jerk[1])
         if curved.size:
             # On lines kappa = sigma = 0: p'' = s'' t and no jerk or snap; the rest only where it curves.
             _, _, aN, jT, jN, sT, sN = _frenet(k[curved], sg[curved], v[curved], acc[curved])
             cc, sc = ct[curved], st[curved]
             acceleration[0, curved] -= aN * sc
             acceleration[1, curved] += aN * cc
-            jerk[0, curved], jerk[1, curved] = jT * cc - jN * sc, jT * sc + jN * cc
+            jerk[0, curved] += jT * cc - jN * sc
+            jerk[1, curved] += jT * sc + jN * cc
             snap[0, curved], snap[1, curved] = sT * cc - sN * sc, sT * sc + sN * cc
         if self.params.yaw_mode is YawMode.ALONG_PATH:
             yaw = th - _TWO_PI * np.floor((th + math.pi) / _TWO_PI)  # [-pi, pi), as _wrap
@@ -444,12 +527,12 @@ class Route:
         """Return the first time (s) at which the target is at arc length ``s_m`` along the route."""
         law = self._law
         s = min(max(s_m, 0.0), self.length_m)
-        a, V, tr = law.accel_m_s2, law.speed_m_s, law.ramp_s
+        V, tr = law.speed_m_s, law.ramp_s
         d_r = 0.5 * V * tr
         if tr > 0.0 and s < d_r:
-            tau = math.sqrt(2.0 * s / a)
+            tau = law.ramp_time_at(s)
         elif tr > 0.0 and s > self.length_m - d_r:
-            tau = law.move_s - math.sqrt(2.0 * (self.length_m - s) / a)
+            tau = law.move_s - law.ramp_time_at(self.length_m - s)
         else:
             tau = tr + (s - d_r) / V
         return law.hold_before_s + tau
@@ -486,6 +569,7 @@ def _check_params(params: RouteParams) -> None:
         ("max_normal_jerk_m_s3", params.max_normal_jerk_m_s3, True),
         ("gravity_m_s2", params.gravity_m_s2, True),
         ("accel_m_s2", params.accel_m_s2, False),
+        ("ramp_jerk_m_s3", params.ramp_jerk_m_s3, True),
         ("hold_before_s", params.hold_before_s, False),
         ("hold_after_s", params.hold_after_s, False),
     ]
@@ -557,7 +641,8 @@ def _segment_problem(
         sh = _shapes(deflection, speed, normal_g, params) if ends else None
         total = sum(float(sh.setback_m[c - 1]) for c in ends) if sh is not None else 0.0
         if accel is not None and accel > 0.0:
-            total += (int(i == 0) + int(i == last)) * speed * speed / (2.0 * accel)
+            ramp = RouteParams(speed, normal_g, 0.0, accel_m_s2=accel, ramp_jerk_m_s3=params.ramp_jerk_m_s3)
+            total += (int(i == 0) + int(i == last)) * ramp.ramp_distance_m
         return total
 
     V, n, acc = params.speed_m_s, params.max_normal_g, params.accel_m_s2
@@ -584,8 +669,18 @@ def _segment_problem(
     if params.ramped and i in (0, last):
         room = length - need(V, n, None)
         ramps = int(i == 0) + int(i == last)
-        if room > 0.0:
-            hints.append(f"accel_m_s2 >= {ramps * V * V / (2.0 * room):.4g}")
+        jr = params.ramp_jerk_m_s3
+
+        def ramps_m(accel: float, jerk: float | None) -> float:
+            return ramps * RouteParams(V, n, 0.0, accel_m_s2=accel, ramp_jerk_m_s3=jerk).ramp_distance_m
+
+        # A ramp shortens with a larger acceleration, down to what its jerk allows (V sqrt(V / j)).
+        if room > 0.0 and ramps_m(1e12, jr) < room:
+            a_min = 1.0 / _largest(lambda inv: ramps_m(1.0 / inv, jr) <= room, 0.0, 1e9)
+            hints.append(f"accel_m_s2 >= {a_min:.4g}")
+        if room > 0.0 and jr is not None and acc is not None and ramps_m(acc, None) < room:
+            j_min = 1.0 / _largest(lambda inv: ramps_m(acc, 1.0 / inv) <= room, 0.0, 1.0 / jr)
+            hints.append(f"ramp_jerk_m_s3 >= {j_min:.4g}")
     hints.append(f"a segment of at least {needed:.4g} m")
     return (
         f"segment points[{i}] {_fmt_xy(points[i])} -> points[{i + 1}] {_fmt_xy(points[i + 1])} is "
@@ -715,13 +810,15 @@ def _build(
     length = s
     ramp_s = params.ramp_time_s
     move_s = length / V + ramp_s  # two ramps each cost half their time over cruising at V
+    jerk = params.ramp_jerk_m_s3
     law = _TimeLaw(
         hold_before_s=params.hold_before_s,
         move_s=move_s,
         ramp_s=ramp_s,
-        accel_m_s2=params.accel_m_s2 if params.ramped and params.accel_m_s2 is not None else 0.0,
+        accel_m_s2=params.ramp_peak_accel_m_s2,
         speed_m_s=V,
         length_m=length,
+        jerk_m_s3=jerk if params.ramped and jerk is not None else 0.0,
     )
     return Route(
         params=params,
