@@ -210,8 +210,8 @@ def test_that_plan_prints_corners_and_totals() -> None:
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
     assert out.count("90.0°") == 3 and "pair" in out
-    assert "length 7.902 m, duration 26.56 s" in out
-    assert "0.1017" in out and "0.0303" in out  # set-back T and corner cut E of each corner
+    assert "length 7.744 m, duration 26.41 s" in out
+    assert "0.2669" in out and "0.0794" in out  # set-back T and corner cut E of each corner
 
 
 def test_that_plan_json_and_csv_carry_the_figures(tmp_path: Path) -> None:
@@ -224,7 +224,8 @@ def test_that_plan_json_and_csv_carry_the_figures(tmp_path: Path) -> None:
     assert summary["duration_s"] == pytest.approx(route.duration_s)
     c = summary["corners"][0]
     assert c["setback_m"] == pytest.approx(route.corners[0].setback_m)
-    assert c["peak_normal_accel_g"] == pytest.approx(0.3)
+    # The 2 m/s^3 jerk limit peaks each 90 deg pair at sqrt(D j V) = 1.12 m/s^2, under n = 0.3 g.
+    assert c["peak_normal_accel_g"] == pytest.approx(math.sqrt(math.pi / 2 * 2.0 * 0.4) / 9.80665)
     header = out.read_text().splitlines()[0].split(",")
     assert header[:4] == ["t_s", "phase", "s_m", "p_x_m"] and header[-1] == "curvature_1_m"
     assert {"v_y_m_s", "a_x_m_s2", "jerk_y_m_s3"} <= set(header)

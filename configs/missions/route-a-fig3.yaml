@@ -7,7 +7,9 @@ frame: enu
 altitude_m: 1.0
 speed_m_s: 0.2              # V
 max_normal_g: 0.08          # n_enable: kappa_lim = n g / V^2 = 19.6 1/m
+max_normal_jerk_m_s3: 2.0   # j (README "Uplink fades")
 accel_m_s2: 0.5
+ramp_jerk_m_s3: 2.0         # S-curve ramps
 hold_before_s: 3.0
 hold_after_s: 3.0
 yaw: fixed

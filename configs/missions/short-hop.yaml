@@ -6,7 +6,9 @@ frame: enu
 altitude_m: 1.0
 speed_m_s: 0.4
 max_normal_g: 0.3
+max_normal_jerk_m_s3: 2.0   # j (README "Uplink fades")
 accel_m_s2: 0.5
+ramp_jerk_m_s3: 2.0         # S-curve ramps
 hold_before_s: 1.0
 hold_after_s: 1.0
 yaw: fixed

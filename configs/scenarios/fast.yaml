@@ -7,5 +7,5 @@ vehicle:
 reference:
   kind: route
   mission: route-a.yaml
-  set: [speed_m_s=1.0, max_normal_g=0.5]
+  set: [speed_m_s=1.0, max_normal_g=0.5, max_normal_jerk_m_s3=3.0, ramp_jerk_m_s3=2.0]
 settle_s: 1.0
