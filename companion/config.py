@@ -92,7 +92,7 @@ class PaperLawConfig(Section, frozen=True):
 class FullOrderConfig(Section, frozen=True):
     """Poles and clips of the full-order law."""
 
-    horizontal_poles_rad_s: tuple[Positive, Positive, Positive, Positive] = (6.0, 6.0, 6.0, 6.0)
+    horizontal_poles_rad_s: tuple[Positive, Positive, Positive, Positive] = (5.0, 5.0, 5.0, 5.0)
     vertical_poles_rad_s: tuple[Positive, Positive] = (4.0, 4.0)
     max_velocity_error_m_s: Positive = 1.0
     braking_deceleration_m_s2: Positive = 1.0

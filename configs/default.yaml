@@ -109,7 +109,7 @@ control:
     k: [4.0, 4.0, 4.0]
     alpha: [4.0, 4.0, 4.0]
   full_order:
-    horizontal_poles_rad_s: [6.0, 6.0, 6.0, 6.0]  # k1..k4: roots of the 4th-order horizontal deviation eq.
+    horizontal_poles_rad_s: [5.0, 5.0, 5.0, 5.0]  # k1..k4: roots of the 4th-order horizontal deviation eq.
     vertical_poles_rad_s: [4.0, 4.0]              # k, alpha of the vertical S_z law (eq. 3-4)
     max_velocity_error_m_s: 1.0                   # far from the path: closing speed cap, m/s
     braking_deceleration_m_s2: 1.0                # far from the path: braking curve deceleration, m/s^2

@@ -11,7 +11,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from companion.config import AttitudeConfig, VehicleConfig
-from companion.control import AttitudeThrustCommand, Limits, PaperGains, PaperLaw, ThrustMap, limit_tilt
+from companion.control import (
+    AttitudeThrustCommand,
+    FullOrderGains,
+    Limits,
+    PaperGains,
+    PaperLaw,
+    ThrustMap,
+    limit_tilt,
+)
 from companion.control.paper import attitude_from_demand
 from companion.dynamics import PlantParams
 from companion.planning.reference import Phase, stationary_sample
@@ -69,9 +77,11 @@ def test_that_the_full_order_law_settles_the_step_within_a_millimetre_without_ov
 
 
 def test_that_a_small_step_follows_the_designed_fourth_order_deviation_equation() -> None:
-    # Inside the clips the horizontal error obeys (s + 6)^4 e = 0: from e = -A, e' = e'' = e''' = 0,
-    # e(t) = -A (1 + wt + (wt)^2/2 + (wt)^3/6) exp(-wt).
-    A, w = 0.01, 6.0
+    # Inside the clips the horizontal error obeys (s + w)^4 e = 0 (the default poles, all at w): from
+    # e = -A, e' = e'' = e''' = 0, e(t) = -A (1 + wt + (wt)^2/2 + (wt)^3/6) exp(-wt).
+    poles = FullOrderGains().horizontal_poles_rad_s
+    assert len(set(poles)) == 1
+    A, w = 0.01, poles[0]
     ref = StepSpec(start_m=(0.0, 0.0, 1.0), end_m=(A, 0.0, 1.0), step_at_s=0.5, duration_s=3.0)
     r = fly(PAPER_ATTITUDE, "full_order", reference=ref, physics_rate_hz=1000.0)
     t = r.record.t_s

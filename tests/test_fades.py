@@ -4,6 +4,8 @@ inside the geofence margin."""
 
 from __future__ import annotations
 
+import math
+
 import msgspec
 import numpy as np
 import pytest
@@ -108,3 +110,28 @@ def test_that_the_search_finds_the_fade_that_throws_route_a_off_without_jerk_lim
     first_corner = (7.4, 8.9)
     search = search_fades(scenario, config, stride_s=0.1, refine=2, between_s=first_corner)
     assert search.worst.deviation_m > 0.5
+
+
+@pytest.mark.slow
+def test_that_route_a_never_commands_the_tilt_limit_and_a_200_ms_fade_at_its_worst_moment_stays_near() -> (
+    None
+):
+    # Route A at the paper's Fig. 4 settings on the paper's vehicle, flown on the EKF, as shipped.
+    scenario = load_scenario("paper-fig4")
+    config = scenario_config(scenario)
+    search = search_fades(scenario, config, duration_s=0.2, stride_s=0.1)
+    record = search.nominal.record
+    assert search.nominal.metrics.completed
+    # The commands stay 10 deg clear of the 35 deg limit all flight (the corners need 6.5 deg of tilt).
+    tilt = command_tilt_rad(record.cmd_euler_rad)
+    assert float(np.max(tilt)) < command_limits(config).max_tilt_rad - math.radians(10.0)
+    # The whole route was searched, at 0.1 s and then tick by tick around the three worst starts.
+    route = record.t_s[record.phase == 1]
+    starts = np.array([o.start_s for o in search.outcomes])
+    assert starts[0] == pytest.approx(route[0]) and starts[-1] > route[-1] - 0.1
+    assert len(starts) > 200
+    # The bound: at the worst moment (a corner apex, where the normal jerk turns from +j to -j and the fade
+    # keeps the vehicle from turning its tilt rate round) the error reaches 75-98 mm (seeds 0-2). 0.15 m
+    # leaves room for the seed and still keeps 0.35 m of the geofence's 0.5 m margin around the route.
+    # Without the jerk limits the same search finds fades that throw it over 0.5 m off (the test above).
+    assert search.worst.deviation_m <= 0.15, search.worst

@@ -51,8 +51,11 @@ def _wrap(a: float) -> float:
 class FullOrderGains:
     """Closed-loop poles (rad/s, as positive numbers) and the clips of the nested saturation."""
 
-    #: k1..k4: the horizontal deviation equation has roots -k1..-k4.
-    horizontal_poles_rad_s: tuple[float, float, float, float] = (6.0, 6.0, 6.0, 6.0)
+    #: k1..k4: the horizontal deviation equation has roots -k1..-k4. At (s + 5)^4 rather than (s + 6)^4 the
+    #: camera-noise part of the command (through c1 T^2 / g on the velocity estimate) is 35 % smaller, so
+    #: the command stays nearer the attitude the vehicle has, for the same tracking on the EKF (lockstep
+    #: paper-fig4: RMS 11.0 mm both; README "Uplink fades").
+    horizontal_poles_rad_s: tuple[float, float, float, float] = (5.0, 5.0, 5.0, 5.0)
     #: k, alpha of the vertical S_z law (eq. 3-4): roots -k, -alpha.
     vertical_poles_rad_s: tuple[float, float] = (4.0, 4.0)
     max_velocity_error_m_s: float = 1.0
