@@ -293,16 +293,21 @@ class _TimeLaw:
         tau = np.where(after, move, t - self.hold_before_s)  # t == end is after the route, exactly
         sddd = np.zeros_like(t)
         if tr > 0.0 and self.jerk_m_s3 > 0.0:
-            up = tau < tr
-            down = ~up & (tau > move - tr)
-            s_up, v_up, a_up, j_up = self._ramp_vector(np.clip(tau, 0.0, tr))
-            s_dn, v_dn, a_dn, j_dn = self._ramp_vector(np.clip(move - tau, 0.0, tr))
-            s = np.where(up, s_up, np.where(down, self.length_m - s_dn, 0.5 * V * tr + V * (tau - tr)))
-            sd = np.where(up, v_up, np.where(down, v_dn, V))
-            sdd = np.where(up, a_up, np.where(down, -a_dn, 0.0))
-            sddd = np.where(up, j_up, np.where(down, j_dn, 0.0))
-            still = (tau < 0.0) | after
-            sd[still], sdd[still], sddd[still] = 0.0, 0.0, 0.0
+            # Cruise everywhere, then the ramps' samples only (most samples are holds or cruise).
+            s = 0.5 * V * tr + V * (tau - tr)
+            sd = np.full_like(t, V)
+            sdd = np.zeros_like(t)
+            before = tau < 0.0
+            up = np.flatnonzero(~before & (tau < tr))
+            down = np.flatnonzero((tau >= tr) & (tau > move - tr) & ~after)
+            if up.size:
+                s[up], sd[up], sdd[up], sddd[up] = self._ramp_vector(tau[up])
+            if down.size:
+                s_dn, sd[down], a_dn, sddd[down] = self._ramp_vector(move - tau[down])
+                s[down], sdd[down] = self.length_m - s_dn, -a_dn
+            s[before] = 0.0
+            still = before | after
+            sd[still] = 0.0
         elif tr > 0.0:
             tau1 = np.clip(tau, 0.0, tr)
             tau2 = np.clip(tau - tr, 0.0, move - 2.0 * tr)
