@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "soak"]
-#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30).
-OPT_IN = {"soak"}
+GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "fades", "soak"]
+#: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30;
+#: fades searches a fade's worst moment in every scenario, 10-20 min).
+OPT_IN = {"fades", "soak"}
 
 
 def machine() -> dict[str, Any]:

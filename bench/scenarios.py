@@ -1,4 +1,5 @@
-"""The lockstep table: every benchmark scenario (DESIGN.md section 4) for both laws, flying on the EKF.
+"""The lockstep table: every benchmark scenario (DESIGN.md section 4) for both laws, flying on the EKF, with
+the peak commanded tilt and the share of ticks at the tilt limit.
 
 Prints one row per (scenario, law) to stderr as well, like the README's table. Also the `wind` push with the
 EKF's disturbance states switched off (what they are there for), and the steady error of the `hover-wind`
@@ -29,11 +30,15 @@ def _row(name: str, law: str, overrides: tuple[str, ...] = ()) -> dict[str, floa
         "crosstrack_rms_mm": m.crosstrack_rms_m * 1000.0,
         "crosstrack_max_mm": m.crosstrack_max_m * 1000.0,
         "completed": 1.0 if m.completed else 0.0,
+        # How close the commands come to the tilt limit (a fade holds whatever was last sent: bench.fades).
+        "cmd_tilt_max_deg": math.degrees(m.extra["cmd_tilt_max_rad"]),
+        "at_tilt_limit_pct": 100.0 * m.extra["cmd_tilt_at_limit_fraction"],
     }
     print(
         f"  {name:16s} {law:10s} {' '.join(overrides):38s} hover {out['hover_std_mm']:6.1f}  "
         f"track {out['track_rms_mm']:6.1f} / {out['track_max_mm']:6.1f}  "
-        f"cross {out['crosstrack_rms_mm']:6.1f} / {out['crosstrack_max_mm']:6.1f} mm",
+        f"cross {out['crosstrack_rms_mm']:6.1f} / {out['crosstrack_max_mm']:6.1f} mm  "
+        f"tilt {out['cmd_tilt_max_deg']:4.1f} deg, {out['at_tilt_limit_pct']:4.2f} % at the limit",
         file=sys.stderr,
     )
     return out

@@ -528,16 +528,17 @@ def search_fades(
     duration_s: float = 0.2,
     recovery_s: float = 1.5,
     stride_s: float = 0.05,
-    refine: int = 3,
+    refine: int = 5,
     between_s: tuple[float, float] | None = None,
 ) -> FadeSearch:
     """Return the outcomes of an uplink fade of ``duration_s`` started all along the flight.
 
-    Searched: the route (a scenario without one: its hold after ``settle_s``; or the starts ``between_s``)
-    as far as a fade and its recovery fit before the flight's end,
-    a start every ``stride_s``, then every control tick within ``stride_s`` of the ``refine`` worst of those
-    — so the worst moment is found by search, not by the luck of one fade's timing. Each fade is judged over
-    its ``duration_s`` and the ``recovery_s`` after it (the displacement peaks 0.5-0.8 s after its start).
+    Searched: the route (a scenario without one: its hold after ``settle_s``; or the starts ``between_s``),
+    as far as a fade and its recovery fit before the flight ends: a start every ``stride_s``, then every
+    control tick within ``stride_s`` of the ``refine`` highest local maxima of those — so the worst moment is
+    found by search, not by the luck of one fade's timing (``stride_s`` = one tick searches every start).
+    Each fade is judged over its ``duration_s`` and the ``recovery_s`` after it (the displacement it causes
+    peaks 0.5-0.8 s after its start).
     """
     if duration_s <= 0.0 or recovery_s < 0.0 or stride_s <= 0.0:
         raise ValueError(
@@ -564,9 +565,16 @@ def search_fades(
     coarse = list(range(lo, hi + 1, stride))
     outcomes = _fade_pass(scenario, config, seed, coarse, record, fade_ticks, recovery_ticks)
     done = set(coarse)
+    # Refine around distinct hills of the coarse curve (its local maxima), the highest first.
+    dev = [o.deviation_m for o in outcomes]
+    peaks = [
+        i
+        for i in range(len(dev))
+        if (i == 0 or dev[i] >= dev[i - 1]) and (i == len(dev) - 1 or dev[i] >= dev[i + 1])
+    ]
     fine: set[int] = set()
-    for o in sorted(outcomes, key=lambda o: o.deviation_m, reverse=True)[:refine]:
-        k = round(o.start_s / dt)
+    for i in sorted(peaks, key=lambda i: dev[i], reverse=True)[:refine]:
+        k = round(outcomes[i].start_s / dt)
         fine.update(j for j in range(max(lo, k - stride + 1), min(hi, k + stride - 1) + 1) if j not in done)
     if fine:
         outcomes += _fade_pass(scenario, config, seed, sorted(fine), record, fade_ticks, recovery_ticks)
