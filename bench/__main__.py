@@ -12,10 +12,23 @@ from pathlib import Path
 from typing import Any
 
 #: Benchmark groups: module bench.<name> with ``run() -> dict[str, float]``.
-GROUPS = ["control", "lockstep", "planner", "ekf", "vision", "link", "loop", "scenarios", "fades", "soak"]
+GROUPS = [
+    "control",
+    "lockstep",
+    "planner",
+    "ekf",
+    "vision",
+    "link",
+    "loop",
+    "scenarios",
+    "fades",
+    "soak",
+    "budget",
+]
 #: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30;
-#: fades searches a fade's worst moment in every scenario, 10-20 min).
-OPT_IN = {"fades", "soak"}
+#: budget flies route A four times under CPU quotas; fades searches a fade's worst moment in every scenario,
+#: about an hour on a loaded 2-core VM).
+OPT_IN = {"fades", "soak", "budget"}
 
 
 def machine() -> dict[str, Any]:
