@@ -594,6 +594,17 @@ def test_that_an_s_curve_ramp_that_does_not_fit_says_what_acceleration_or_jerk_w
             plan_route(points, RouteParams(**{**params.__dict__, **worse}))
 
 
+def test_that_a_jerk_limited_corner_that_a_higher_jerk_limit_would_fit_names_it() -> None:
+    points = [(0.0, 0.0), (2.0, 0.0), (2.0, 0.4), (0.0, 0.4)]
+    params = RouteParams(**{**PARAMS.__dict__, "max_normal_jerk_m_s3": 2.0})
+    with pytest.raises(MissionError) as exc:
+        plan_route(points, params)
+    j_min = float(str(exc.value).split("max_normal_jerk_m_s3 >= ")[1].split(",")[0])
+    plan_route(points, RouteParams(**{**params.__dict__, "max_normal_jerk_m_s3": j_min * 1.001}))
+    with pytest.raises(MissionError):
+        plan_route(points, RouteParams(**{**params.__dict__, "max_normal_jerk_m_s3": j_min * 0.99}))
+
+
 def test_that_a_jerk_limited_corner_that_no_g_can_fit_says_so() -> None:
     points = [(0.0, 0.0), (1.0, 0.0), (1.0, 0.3), (0.0, 0.3)]
     params = RouteParams(speed_m_s=1.0, max_normal_g=0.3, altitude_m=1.0, max_normal_jerk_m_s3=1.0)

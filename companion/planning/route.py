@@ -28,7 +28,7 @@ import bisect
 import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -642,8 +642,10 @@ def _segment_problem(
     # Corner c (at points[c], 1 <= c <= N-2) is entry c - 1 of the corner arrays.
     ends = [c for c in (i, i + 1) if 1 <= c <= last]
 
-    def need(speed: float, normal_g: float, accel: float | None) -> float:
-        sh = _shapes(deflection, speed, normal_g, params) if ends else None
+    def need(speed: float, normal_g: float, accel: float | None, jerk: float | None = -1.0) -> float:
+        """Return the length the segment needs (``jerk`` -1: the mission's normal-jerk limit)."""
+        corner = params if jerk == -1.0 else replace(params, max_normal_jerk_m_s3=jerk)
+        sh = _shapes(deflection, speed, normal_g, corner) if ends else None
         total = sum(float(sh.setback_m[c - 1]) for c in ends) if sh is not None else 0.0
         if accel is not None and accel > 0.0:
             ramp = RouteParams(speed, normal_g, 0.0, accel_m_s2=accel, ramp_jerk_m_s3=params.ramp_jerk_m_s3)
@@ -671,6 +673,11 @@ def _segment_problem(
             hints.append(f"max_normal_g >= {g_min:.4g}")
         else:
             hints.append("no max_normal_g fits at this speed")
+        jn = params.max_normal_jerk_m_s3
+        if jn is not None and need(V, n, acc, None) <= length:
+            # A corner with a higher jerk limit sets back less, down to what n alone allows.
+            j_min = 1.0 / _largest(lambda inv: need(V, n, acc, 1.0 / inv) <= length, 0.0, 1.0 / jn)
+            hints.append(f"max_normal_jerk_m_s3 >= {j_min:.4g}")
     if params.ramped and i in (0, last):
         room = length - need(V, n, None)
         ramps = int(i == 0) + int(i == last)
