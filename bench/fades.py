@@ -46,8 +46,10 @@ def _before(scenario: Scenario) -> Scenario:
 def figures(scenario: Scenario, overrides: tuple[str, ...] = ()) -> dict[str, float]:
     """Return the tilt and fade figures of one scenario (degrees, percent, millimetres, seconds)."""
     config = scenario_config(scenario, None, list(overrides))
-    duration = scenario.trajectory().duration_s
-    stride = max(0.05, (duration - scenario.settle_s) / 200.0)
+    if isinstance(scenario.reference, RouteSpec):
+        stride = 0.05
+    else:  # a hold or a step: no route, the span after settle_s is searched
+        stride = max(0.05, (scenario.trajectory().duration_s - scenario.settle_s) / 200.0)
     search = search_fades(scenario, config, duration_s=FADE_S, stride_s=stride)
     extra = search.nominal.metrics.extra
     worst = search.worst
@@ -69,13 +71,24 @@ def _mm(x: float) -> str:
     return f"{x:.0f} mm" if math.isfinite(x) else "lost (> 10 m)"
 
 
+def row(name: str, before: dict[str, float], after: dict[str, float]) -> str:
+    """Return the README table's row of one scenario, before -> after."""
+    return (
+        f"| {name} | {before['cmd_tilt_max_deg']:.1f} -> {after['cmd_tilt_max_deg']:.1f} deg "
+        f"| {before['at_tilt_limit_pct']:.2f} % -> {after['at_tilt_limit_pct']:.2f} % "
+        f"| {_mm(before['fade_worst_deviation_mm'])} ({before['fade_worst_at_s']:.2f} s) -> "
+        f"{_mm(after['fade_worst_deviation_mm'])} ({after['fade_worst_at_s']:.2f} s) "
+        f"| {_mm(before['fade_worst_displacement_mm'])} -> {_mm(after['fade_worst_displacement_mm'])} |"
+    )
+
+
 def run() -> dict[str, float]:
     """Return the figures keyed scenario_{before,after}_figure; print the README's table to stderr."""
     out: dict[str, float] = {}
     scenarios = [load_scenario(name) for name in available_scenarios()] + [_short_hop()]
     print(
-        "| scenario | peak tilt command (before -> after) | at the 35 deg limit | worst deviation after a "
-        "200 ms fade (at t) |\n| --- | --- | --- | --- |",
+        "| scenario | peak tilt command | ticks at the 35 deg limit | worst deviation after a 200 ms fade "
+        "(its start) | most the fade moved the vehicle |\n| --- | --- | --- | --- | --- |",
         file=sys.stderr,
     )
     for scenario in scenarios:
@@ -84,12 +97,5 @@ def run() -> dict[str, float]:
         for tag, figs in (("before", before), ("after", after)):
             for key, value in figs.items():
                 out[f"{scenario.name}_{tag}_{key}"] = value if math.isfinite(value) else -1.0
-        print(
-            f"| {scenario.name} | {before['cmd_tilt_max_deg']:.1f} -> {after['cmd_tilt_max_deg']:.1f} deg "
-            f"| {before['at_tilt_limit_pct']:.2f} % -> {after['at_tilt_limit_pct']:.2f} % "
-            f"| {_mm(before['fade_worst_deviation_mm'])} ({before['fade_worst_at_s']:.2f} s) -> "
-            f"{_mm(after['fade_worst_deviation_mm'])} ({after['fade_worst_at_s']:.2f} s) |",
-            file=sys.stderr,
-            flush=True,
-        )
+        print(row(scenario.name, before, after), file=sys.stderr, flush=True)
     return out
