@@ -4,6 +4,10 @@ No sockets, no sleeps: runs as fast as the CPU allows. The plant is integrated w
 physics rate; the controller runs at ``control.rate_hz`` on the state it is shown; commands reach the plant
 through the attitude loop's pure delay; the vehicle's true thrust map (its own hover thrust) turns the
 normalised command into newtons, so a wrong configured hover thrust shows up as it would in flight.
+
+Uplink fades (:class:`UplinkFade`, a MAVLink loss burst towards the autopilot) keep the plant on the last
+command it got while the law and the estimator carry on; :func:`search_fades` forks one nominal run at
+each searched start time to find the moment where a fade does the most harm.
 """
 
 from __future__ import annotations
