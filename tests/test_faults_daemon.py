@@ -113,35 +113,55 @@ def test_that_the_route_is_flown_within_5_cm_rms_with_10_percent_loss_and_20_ms_
     print(f"10 % loss + 20 ms jitter: track RMS {rms_mm:.1f} mm, max {max_mm:.1f} mm")
 
 
-def test_that_loss_bursts_keep_the_estimate_and_end_in_a_completed_route_or_a_geofence_landing(
+def test_that_loss_bursts_keep_the_estimate_and_the_route_flown_within_the_geofence_margin(
     make_rig: Any,
 ) -> None:
     # 200 ms radio fades, one every 5 s on average in each direction. A fade on the uplink is invisible to
     # the daemon: PX4 holds the last setpoint it got while the filter propagates the commands it sent, and
     # the autopilot's attitude is refused by the gate until the filter re-locks onto it
-    # (estimator.attitude_reset_after). A fade that catches a large command can push the vehicle far off;
-    # what must hold is the estimate, and the end: the route flown, or the geofence landing it.
+    # (estimator.attitude_reset_after). The commands must never be so far from what the vehicle does that
+    # holding one for a fade throws it off: with the shipped missions' jerk-limited corners and ramps a
+    # 200 ms fade at the worst moment moves the vehicle ~0.08 m in lockstep (README "Uplink fades"), so the
+    # route is flown to its end, its worst error well inside the geofence's 0.5 m margin.
     faults = {"enabled": True, "seed": 8, "burst_per_s": 0.2, "burst_ms": 200.0}
     rig = make_rig(link={"faults": faults})
-    status = rig.fly(SHORT_HOP)
+    rig.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
+    assert rig.request({"cmd": "mission.upload", "text": SHORT_HOP.read_text(), "name": SHORT_HOP.name})["ok"]
+    rig.poll(lambda s: s.get("mission") is not None, 10.0, "the mission to load")
+    assert rig.request({"cmd": "start"})["ok"]
+    # Uplink fades that began during the route (the counters at its start and end): for the printout.
+    ended = lambda s: s["flights_completed"] >= 1  # noqa: E731
+    on_route = rig.poll(lambda s: s["state"] == "route" or ended(s), 60.0, "the route")
+    after_route = rig.poll(lambda s: s["state"] != "route" or ended(s), 60.0, "the end of the route")
+    status = rig.poll(ended, 60.0, "the flight to end")
     outcome = status["last_outcome"]
-    assert outcome == "route complete" or (
-        outcome.startswith("failsafe (geofence") and outcome.endswith(": land")
-    ), _story(rig)
+    assert outcome == "route complete", _story(rig)
     assert status["link"]["armed"] is False and status["link"]["landed_state"] == "ON_GROUND"
     counters = status["link"]["counters"]
     assert counters["fault_rx_bursts"] >= 1 and counters["fault_tx_bursts"] >= 1, counters
-    cols = _columns(rig.flight_dirs()[-1])
+    flight = rig.flight_dirs()[-1]
+    cols = _columns(flight)
     # On the route (1 m up, 3 m from the camera); the takeoff starts on the ground 4 m away, where the
     # fixes themselves scatter by centimetres.
-    on_route = np.array([s == "route" for s in cols["state"]])
-    est_err = _norm(cols, "est", "true", on_route)
+    route_rows = np.array([s == "route" for s in cols["state"]])
+    est_err = _norm(cols, "est", "true", route_rows)
     assert len(est_err) > 300 and float(np.percentile(est_err, 95)) < 0.05
+    metrics = make_report(flight)
     _, errors = _route_errors(cols)
+    assert len(errors) > 300
+    # Bounds: DESIGN's real-time bars without faults are RMS 30 mm, max 80 mm; a worst-moment fade adds
+    # ~0.08 m (lockstep) and a host stall of ~0.1 s on top of it is a longer fade. 0.2 m keeps 0.3 m of the
+    # 0.5 m geofence margin; a fade that throws the vehicle off (as 13.8 m/s^3 corners did) costs metres.
+    assert metrics["track_rms_m"] <= 0.04 and _rms(errors) <= 0.04
+    assert metrics["track_max_m"] <= 0.2
     health = status["estimator"]["health"]
+    route_bursts = (
+        after_route["link"]["counters"]["fault_tx_bursts"] - on_route["link"]["counters"]["fault_tx_bursts"]
+    )
     print(
-        f"bursts: {outcome}; estimate error p95 {np.percentile(est_err, 95) * 1000:.1f} mm, "
-        f"route RMS {_rms(errors) * 1000:.1f} mm, attitude resets {health['attitude_resets']}"
+        f"bursts: {outcome}; {route_bursts} uplink fades began on the route; estimate error p95 "
+        f"{np.percentile(est_err, 95) * 1000:.1f} mm, route RMS {metrics['track_rms_m'] * 1000:.1f} mm, "
+        f"max {metrics['track_max_m'] * 1000:.1f} mm, attitude resets {health['attitude_resets']}"
     )
 
 
