@@ -21,14 +21,16 @@ GROUPS = [
     "link",
     "loop",
     "scenarios",
+    "fades",
     "soak",
     "budget",
     "px4",
 ]
 #: Groups that run only when named with --only (long: soak flies for COMPANION_SOAK_MINUTES, default 30;
-#: budget flies route A four times under CPU quotas; px4 needs a PX4 SITL build in COMPANION_PX4_BUILD and
-#: flies real-time flights on it).
-OPT_IN = {"soak", "budget", "px4"}
+#: budget flies route A four times under CPU quotas; fades searches a fade's worst moment in every scenario,
+#: about an hour on a loaded 2-core VM; px4 needs a PX4 SITL build in COMPANION_PX4_BUILD and flies
+#: real-time flights on it).
+OPT_IN = {"fades", "soak", "budget", "px4"}
 
 
 def machine() -> dict[str, Any]:
