@@ -36,13 +36,13 @@ def create_link(
 ) -> Link:
     """Return the configured backend (``link.backend``), not yet running.
 
-    ``time_observer`` receives the vehicle's time of each ATTITUDE message (pymavlink backend only: MAVSDK
-    does not hand out the autopilot's timestamps), for a clock that follows the vehicle.
+    ``time_observer`` receives the vehicle's time of each attitude message (both backends), for a clock that
+    follows the vehicle.
     """
     if config.backend == "mavsdk":
         from companion.link.mavsdk_link import MavsdkLink
 
-        return MavsdkLink(config, clock)
+        return MavsdkLink(config, clock, time_observer=time_observer)
     from companion.link.mavlink_link import MavlinkLink
 
     return MavlinkLink(config, clock, time_observer=time_observer)
