@@ -161,6 +161,8 @@ class FlightCore:
         self.latest_fix: PositionFix | None = None
         self.latest_attitude: AttitudeSample | None = None
         self.latest_imu: ImuSample | None = None
+        #: When attitude or IMU telemetry last arrived (inf: not yet, so silence is not judged before).
+        self._telemetry_at_s = math.inf
         self._sigma_high_since: float | None = None
         self._was_landed = True
         self._airborne = False
@@ -178,11 +180,12 @@ class FlightCore:
         state = self._estimate(t, inp, notes)
         health = self.ekf.health() if self.ekf is not None else None
         self._track_ground(t, ap, state, notes)
-        problem = self._estimator_problem(health)
+        link_ok = ap.link_ok and not self._autopilot_silent(t)
+        problem = self._estimator_problem(health) if link_ok else ""
         obs = Observation(
             t_s=t,
-            link_ok=ap.link_ok,
-            vehicle_mode=ap.mode if ap.link_ok else None,
+            link_ok=link_ok,
+            vehicle_mode=ap.mode if link_ok else None,
             armed=ap.armed,
             landed=ap.landed,
             estimator_ok=not problem,
@@ -218,6 +221,8 @@ class FlightCore:
             self.latest_attitude = inp.attitude
         if inp.imu is not None:
             self.latest_imu = inp.imu
+        if inp.attitude is not None or inp.imu is not None:
+            self._telemetry_at_s = t
         fixes = list(inp.fixes)
         ekf = self.ekf
         if ekf is not None and self._needs_restart(ekf):
@@ -250,6 +255,12 @@ class FlightCore:
             self._last_zero_velocity_s = t
         ekf.predict(t)
         return ekf.state()
+
+    def _autopilot_silent(self, t: float) -> bool:
+        """Return whether the autopilot's telemetry (attitude and IMU alike) stopped ``max_attitude_age_s``
+        ago after it had flowed: the link is gone (PX4 streams both at 50-100 Hz), whatever the 1 Hz
+        heartbeat's timeout says yet, and that is a link loss, not a stale estimator input."""
+        return t - self._telemetry_at_s > self.params.max_attitude_age_s
 
     def _zero_velocity(self, ap: AutopilotStatus) -> bool:
         """Return whether the vehicle is held still by the ground: landed, and we are not lifting it off."""

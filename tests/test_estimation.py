@@ -587,8 +587,9 @@ def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
 
 
 def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_velocity() -> None:
-    # The vehicle was kicked: it moves at 1 m/s along x while the model says it hovers (a take-off kick,
-    # a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the motion at 20 Hz, 50 ms late.
+    # The vehicle was kicked: from where it hovered it moves off at 1 m/s along x while the model says it
+    # hovers (a take-off kick, a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the motion
+    # at 20 Hz, 50 ms late: they leave the last accepted fix smoothly.
     rng = np.random.default_rng(3)
     results = {}
     for after in (0, 5):
@@ -601,7 +602,7 @@ def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_v
                 f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
             if k % 5 == 0:
                 t_fix = t - 0.05
-                p = np.array([0.2 + 1.0 * (t_fix - 0.5), 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
+                p = np.array([1.0 * (t_fix - 0.5), 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
                 outcomes.append(f.update_position(t_fix, p, np.eye(3) * 1e-4))
         results[after] = (outcomes, f.x, f.health())
     locked, _, h_locked = results[0]
@@ -611,8 +612,27 @@ def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_v
     # Four refusals, then the fifth fix re-locks onto their line; from then on fixes are fused again.
     assert relocked[first : first + 5] == [Outcome.REJECTED_GATE] * 4 + [Outcome.ACCEPTED]
     assert relocked[-5:] == [Outcome.ACCEPTED] * 5 and h.position_resets == 1
-    assert abs(x[0] - (0.2 + 1.0 * 1.0)) < 0.03 and abs(x[3] - 1.0) < 0.1  # position and velocity found
+    assert abs(x[0] - 1.0) < 0.03 and abs(x[3] - 1.0) < 0.1  # position and velocity found
     assert h.consecutive_position_rejections == 0
+
+
+def test_that_a_steady_decoy_that_agrees_with_itself_never_re_locks_the_position() -> None:
+    # The vehicle's marker is cut by the image border while a twin 1 m off stays in view for 1 s: 20 fixes
+    # on a perfect constant-velocity line (v = 0) that jumps 1 m from the last accepted fix. A line through
+    # refused fixes alone would re-lock onto it (seen in the camera-fault flight: estimate 1.25 m off).
+    rng = np.random.default_rng(5)
+    f = _hovering_filter(5)
+    outcomes = []
+    for k in range(51, 151):
+        t = k * 0.01
+        f.predict(t)
+        if k % 2 == 0:
+            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
+        if k % 5 == 0:
+            p = np.array([1.0, 0.0, 1.0]) + 0.005 * rng.standard_normal(3)
+            outcomes.append(f.update_position(t - 0.05, p, np.eye(3) * 1e-4))
+    assert outcomes == [Outcome.REJECTED_GATE] * 20
+    assert f.health().position_resets == 0 and abs(f.x[0]) < 0.05
 
 
 def test_that_a_lone_decoy_and_scattered_fixes_never_re_lock_the_position() -> None:

@@ -445,9 +445,11 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_pre
     rows = (t_s >= dropout) & (t_s < failsafe)
     assert np.count_nonzero(rows) >= 40 and np.all(np.asarray(cols["stream"])[rows] == 1)
     assert float(np.percentile(_norm(cols, "true", "ref", rows), 95)) < 0.15
-    # ... then the failsafe asked PX4 to land once the fix was 1 s old (no sooner; later by a tick and a host
-    # stall at most), and nothing asked for OFFBOARD again.
-    assert 1.0 <= failsafe - last_fix <= 1.15, failsafe - last_fix
+    # ... then the failsafe asked PX4 to land once the fix was 1 s old (later by a tick and a host stall at
+    # most), and nothing asked for OFFBOARD again. The failsafe counts from the newest fix the filter fused,
+    # the log's fix_age_s from the newest it received: when the gate refused the last one before the
+    # dropout (seen: 0.95 s) the log's is a frame (0.05 s) later.
+    assert 1.0 - 0.06 <= failsafe - last_fix <= 1.15, failsafe - last_fix
     after = [e for t, e in transitions if t > failsafe and e.startswith("request")]
     assert after and all(e.startswith("request land") for e in after), after
     assert any(e.endswith("landed and disarmed") for _, e in transitions)

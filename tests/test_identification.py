@@ -310,8 +310,19 @@ def test_that_a_closed_loop_lockstep_route_of_the_px4_like_vehicle_is_recovered(
     from companion.sim.scenarios import load_scenario
 
     # The real controller on its EKF flies route A (the attitude commands come from the closed loop, and
-    # so depend on the sensor noise); 0.5 deg of noise is added to the logged true attitude.
+    # so depend on the sensor noise); 0.5 deg of noise is added to the logged true attitude. Route A as the
+    # paper flies it (corners at 13.8 m/s^3, acceleration steps): the shipped mission's jerk limits leave
+    # the attitude too little excitation above 0.5 Hz to identify from (identify says "not excited").
+    import msgspec
+
+    from companion.sim.scenarios import RouteSpec
+
     scenario = load_scenario("px4-like")
+    route = msgspec.structs.replace(
+        scenario.reference, set=["max_normal_jerk_m_s3=null", "ramp_jerk_m_s3=null"]
+    )
+    assert isinstance(route, RouteSpec)
+    scenario = msgspec.structs.replace(scenario, reference=route)
     record = run_lockstep(scenario, scenario_config(scenario), seed=3).record
     rng = np.random.default_rng(5)
     n = len(record.t_s)

@@ -346,6 +346,8 @@ class ExtendedKalmanFilter:
         self._refused_fixes: deque[tuple[float, FloatArray, FloatArray]] = deque(
             maxlen=max(settings.position_reset_after, 1)
         )
+        #: The newest fix the gate accepted (t, z, R): a re-lock line must continue from it.
+        self._last_accepted_fix: tuple[float, FloatArray, FloatArray] | None = None
         #: NIS of the last measurement handed in (NaN if it was refused before gating).
         self.last_nis = math.nan
 
@@ -563,6 +565,8 @@ class ExtendedKalmanFilter:
                 if meas.relock is not None and not nis <= stats.gate:
                     self.position_resets += 1  # counted here: a replay that re-applies it is not a new one
                 self._refused_fixes.clear()
+                if self._last_accepted_fix is None or meas.t_s >= self._last_accepted_fix[0]:
+                    self._last_accepted_fix = (meas.t_s, z, R)
             else:
                 self._refused_fixes.append((meas.t_s, z, R))
         if accepted:
@@ -580,7 +584,10 @@ class ExtendedKalmanFilter:
         velocity, their 6x6 covariance), or None unless enough of them agree with it (the same gate).
 
         Weighted least squares of p(t) = a + b (t - t_meas) over the last ``position_reset_after`` fixes;
-        they agree when the residuals' chi-square passes the gate's tail probability for 3N - 6 dof.
+        they agree when the residuals' chi-square passes the gate's tail probability for 3N - 6 dof. The line
+        must also continue from the newest fix the gate accepted (its position there within the same gate):
+        a prediction that drifted away from the vehicle leaves fixes that diverge from the last good one
+        smoothly, while a decoy (a twin marker, a reflection) or a wrong pose jumps away from it.
         """
         n_needed = self.settings.position_reset_after
         refused = self._refused_fixes
@@ -607,6 +614,17 @@ class ExtendedKalmanFilter:
         if not chi2 <= gate_threshold(self.settings.gate_sigma, 3 * len(fixes) - 6):
             return None
         pos_floor, vel_floor = self.settings.position_reset_sigma
+        if self._last_accepted_fix is not None:
+            t_acc, z_acc, R_acc = self._last_accepted_fix
+            J = np.hstack((np.eye(3), (t_acc - t_ref) * np.eye(3)))
+            gap = z_acc - J @ theta
+            S = J @ cov @ J.T + R_acc + np.eye(3) * pos_floor**2
+            try:
+                jump = float(gap @ np.linalg.solve(S, gap))
+            except np.linalg.LinAlgError:
+                return None
+            if not jump <= gate_threshold(self.settings.gate_sigma, 3):
+                return None
         cov[:3, :3] += np.eye(3) * pos_floor**2
         cov[3:, 3:] += np.eye(3) * vel_floor**2
         return theta[:3], theta[3:], cov
