@@ -588,8 +588,8 @@ def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
 
 def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_velocity() -> None:
     # The vehicle was kicked: from where it hovered it moves off at 1 m/s along x while the model says it
-    # hovers (a take-off kick, a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the motion
-    # at 20 Hz, 50 ms late: they leave the last accepted fix smoothly.
+    # hovers (a take-off kick, a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the
+    # motion at 20 Hz, 50 ms late: they leave the last accepted fix smoothly.
     rng = np.random.default_rng(3)
     results = {}
     for after in (0, 5):

@@ -306,16 +306,14 @@ def test_that_the_cli_refuses_an_unexcited_flight_with_exit_1_naming_the_axes(
 
 @pytest.mark.slow
 def test_that_a_closed_loop_lockstep_route_of_the_px4_like_vehicle_is_recovered() -> None:
-    from companion.sim.lockstep import run_lockstep, scenario_config
-    from companion.sim.scenarios import load_scenario
-
     # The real controller on its EKF flies route A (the attitude commands come from the closed loop, and
     # so depend on the sensor noise); 0.5 deg of noise is added to the logged true attitude. Route A as the
     # paper flies it (corners at 13.8 m/s^3, acceleration steps): the shipped mission's jerk limits leave
     # the attitude too little excitation above 0.5 Hz to identify from (identify says "not excited").
     import msgspec
 
-    from companion.sim.scenarios import RouteSpec
+    from companion.sim.lockstep import run_lockstep, scenario_config
+    from companion.sim.scenarios import RouteSpec, load_scenario
 
     scenario = load_scenario("px4-like")
     route = msgspec.structs.replace(
