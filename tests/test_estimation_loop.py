@@ -70,7 +70,7 @@ def test_that_disturbance_states_remove_the_steady_error_of_a_constant_push(dist
 
 @pytest.mark.slow
 def test_that_the_filter_is_consistent_over_fifty_monte_carlo_runs_of_the_step() -> None:
-    report = run_consistency("step", runs=50, seed=100)
+    report = run_consistency("step", runs=50, seed=100, workers=2)
     assert report.completed_runs == 50
     assert report.nees_inside, report
     assert report.nees_fraction_inside > 0.85
@@ -86,7 +86,7 @@ def test_that_the_filter_is_consistent_over_fifty_monte_carlo_runs_of_the_step()
 @pytest.mark.slow
 def test_that_the_filter_is_consistent_over_fifty_monte_carlo_runs_of_paper_fig4() -> None:
     # The acceptance run: route A at 0.4 m/s (corners at 0.3 g), controller on the estimate.
-    report = run_consistency("paper-fig4", runs=50)
+    report = run_consistency("paper-fig4", runs=50, workers=2)
     assert report.completed_runs == 50
     assert report.nees_inside, report
     assert report.nees_fraction_inside > 0.9

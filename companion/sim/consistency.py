@@ -80,6 +80,32 @@ def _band(mean_of: int, dof: int) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+@dataclass(frozen=True)
+class _Run:
+    completed: bool
+    n_state: int
+    nees: np.ndarray
+    position_nis: np.ndarray
+    attitude_nis: np.ndarray
+    position_rejected: int
+
+
+def _one_run(sc: Scenario, config: Config, seed: int, settle_s: float) -> _Run:
+    """Return what one seeded lockstep run contributes to the report."""
+    result = run_lockstep(sc, config, seed=seed, record_nees=True)
+    est = result.estimation
+    if est is None:  # pragma: no cover - state_source is forced to ekf above
+        raise ConfigError("consistency runs need state_source: ekf")
+    return _Run(
+        bool(result.metrics.completed),
+        est.n_state,
+        est.nees[est.t_s >= settle_s],
+        est.position_nis,
+        est.attitude_nis,
+        est.health.position_rejected,
+    )
+
+
 def run_consistency(
     scenario: str | Scenario,
     runs: int = 50,
@@ -87,8 +113,10 @@ def run_consistency(
     seed: int = 0,
     overrides: Sequence[str] = DEFAULT_OVERRIDES,
     settle_s: float = 1.0,
+    workers: int = 1,
 ) -> ConsistencyReport:
-    """Return NEES/NIS of ``runs`` seeded lockstep runs of a scenario (a name, a path or a Scenario)."""
+    """Return NEES/NIS of ``runs`` seeded lockstep runs of a scenario (a name, a path or a Scenario), flown
+    in ``workers`` processes (the runs are independent; the report does not depend on it)."""
     base = load_scenario(scenario) if isinstance(scenario, str) else scenario
     sensors = base.sensors.attitude
     config = scenario_config(
@@ -108,17 +136,21 @@ def run_consistency(
     n_state = 0
     rejected = 0
     completed = 0
-    for i in range(runs):
-        result = run_lockstep(sc, config, seed=seed + i, record_nees=True)
-        est = result.estimation
-        if est is None:  # pragma: no cover - state_source is forced to ekf above
-            raise ConfigError("consistency runs need state_source: ekf")
-        completed += int(result.metrics.completed)
-        n_state = est.n_state
-        nees_rows.append(est.nees[est.t_s >= settle_s])
-        pos_nis.append(est.position_nis)
-        att_nis.append(est.attitude_nis)
-        rejected += est.health.position_rejected
+    seeds = [seed + i for i in range(runs)]
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers) as pool:
+            outcomes = list(pool.map(_one_run, [sc] * runs, [config] * runs, seeds, [settle_s] * runs))
+    else:
+        outcomes = [_one_run(sc, config, s, settle_s) for s in seeds]
+    for run in outcomes:
+        completed += int(run.completed)
+        n_state = run.n_state
+        nees_rows.append(run.nees)
+        pos_nis.append(run.position_nis)
+        att_nis.append(run.attitude_nis)
+        rejected += run.position_rejected
     ticks = min(len(r) for r in nees_rows)
     nees = np.vstack([r[:ticks] for r in nees_rows])
     per_tick = nees.mean(axis=0)
