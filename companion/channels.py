@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -63,6 +63,59 @@ class LatestMailbox(Generic[T]):
         """Yield values as they arrive (latest-wins: a slow consumer sees the newest, drops are counted)."""
         while True:
             yield await self.get()
+
+
+class LazyLatestMailbox(LatestMailbox[T]):
+    """A :class:`LatestMailbox` that can hold a value still to be decoded: ``put_lazy(decode)`` stores the
+    decoder and the value is made on first read. A stream read at 20 Hz but written at 100 Hz decodes a
+    fifth of its samples (the camera process's truth: decoding each cost ~30 % of its Python time).
+
+    Reads may come from another thread than writes: a read races a write at worst into one extra decode.
+    """
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self._decode: Callable[[], T] | None = None
+
+    def put(self, value: T) -> None:
+        """Store ``value`` (already decoded)."""
+        self._decode = None
+        super().put(value)
+
+    def put_lazy(self, decode: Callable[[], T]) -> None:
+        """Store a value that ``decode()`` returns when it is first read."""
+        if self._unread:
+            self.drops += 1
+        self._decode = decode
+        self._unread = True
+        self.puts += 1
+        self._event.set()
+
+    def _materialise(self) -> None:
+        decode = self._decode
+        if decode is not None:
+            value = decode()
+            if self._decode is decode:
+                self._value = value
+                self._decode = None
+
+    def take(self) -> T | None:
+        """Return the unread value (decoded now if it was put lazily) and mark it read, or None."""
+        self._materialise()
+        return super().take()
+
+    def peek(self) -> T | None:
+        """Return the latest value (decoded now if it was put lazily), None before the first."""
+        self._materialise()
+        return super().peek()
+
+    async def get(self) -> T:
+        """Return the next unread value, waiting for one if needed."""
+        while not self._unread:
+            self._event.clear()
+            await self._event.wait()
+        self._materialise()
+        return await super().get()
 
 
 class DropOldestQueue(Generic[T]):

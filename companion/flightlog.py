@@ -152,7 +152,10 @@ class FlightLogWriter:
             return
         self._rows.append(tuple(values))
         self.max_row_depth = max(self.max_row_depth, depth + 1)
-        self._wake.set()
+        if depth + 1 >= self.queue_rows // 2:
+            # Rows are otherwise written in batches when the writer wakes by itself (every half flush
+            # interval): waking its thread for each of 100 rows a second cost ~5 % of the daemon's CPU.
+            self._wake.set()
 
     def event(self, t_s: float, text: str, **fields: Any) -> None:
         """Queue one event line; never blocks (events wait in their own queue while the disk is slow)."""

@@ -110,6 +110,9 @@ class Daemon:
         scenario: str = "",
     ) -> None:
         self.config = config
+        self._starvation_countdown = 0
+        self._truth_euler: tuple[object, tuple[float, ...]] = (None, ())
+        self._starved = ""
         check_paths(config)  # a clear ConfigError now rather than a traceback from the first write
         local = MonotonicClock(spin_window_s=config.daemon.timer_spin_ms / 1000.0)
         self.vehicle_clock = VehicleClock(local=local) if config.daemon.clock == "vehicle" else None
@@ -268,6 +271,15 @@ class Daemon:
         """Return the mission executive's state (kept by the flight core)."""
         return self.core.executive
 
+    def _starvation(self) -> str:
+        """Return the loop's starvation verdict, judged every 10th tick (it sorts ~2 s of lateness)."""
+        self._starvation_countdown -= 1
+        if self._starvation_countdown <= 0:
+            self._starvation_countdown = 10
+            ex = self.config.executive
+            self._starved = self.loop_stats.starvation(ex.starved_skipped_fraction, ex.starved_late_p90_s)
+        return self._starved
+
     def _tick(self, now: float, due: float, lateness_s: float) -> Decision:
         """Run one control tick; return the executive's decision."""
         work0 = time.perf_counter()
@@ -288,9 +300,7 @@ class Daemon:
                 fixes=tuple(self.fixes.drain()),
                 imu=self.link.imu.take(),
                 commands=commands,
-                cpu_problem=self.loop_stats.starvation(
-                    self.config.executive.starved_skipped_fraction, self.config.executive.starved_late_p90_s
-                ),
+                cpu_problem=self._starvation(),
             )
         )
         decision = out.decision
@@ -420,7 +430,9 @@ class Daemon:
             dt = now - truth.t_s
             true_p = tuple(truth.position_m + truth.velocity_m_s * dt) if 0.0 <= dt < 0.2 else nan3
             true_v = tuple(truth.velocity_m_s) if 0.0 <= dt < 0.2 else nan3
-            true_e = tuple(frames.euler_from_quaternion(truth.attitude_wxyz)) if 0.0 <= dt < 0.2 else nan3
+            if truth is not self._truth_euler[0]:  # a new sample: its Euler angles once, not every tick
+                self._truth_euler = (truth, tuple(frames.euler_from_quaternion(truth.attitude_wxyz)))
+            true_e = self._truth_euler[1] if 0.0 <= dt < 0.2 else nan3
         else:
             true_p = true_v = true_e = nan3
         fix = self.core.latest_fix

@@ -9,10 +9,11 @@ asks for that rate with SET_MESSAGE_INTERVAL from this socket (SITL then sends u
 from __future__ import annotations
 
 import asyncio
+import functools
 import time
 from collections.abc import Callable
 
-from companion.channels import LatestMailbox
+from companion.channels import LazyLatestMailbox
 from companion.config import TruthConfig
 from companion.link import px4
 from companion.link.codec import MavlinkCodec, dialect
@@ -52,7 +53,8 @@ class TruthReceiver:
                 {dialect.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, dialect.MAVLINK_MSG_ID_COMMAND_ACK}
             ),
         )
-        self.truth: LatestMailbox[GroundTruth] = LatestMailbox("truth")
+        #: Decoded when read (see LazyLatestMailbox), unless ``on_truth`` wants every sample.
+        self.truth: LazyLatestMailbox[GroundTruth] = LazyLatestMailbox("truth")
         self._decoded = 0
         self._rate_result: px4.CommandResult | None = None
         #: Thread CPU time spent receiving, s.
@@ -77,9 +79,11 @@ class TruthReceiver:
             name = msg.get_type()
             if name == "HIL_STATE_QUATERNION":
                 self._decoded += 1
-                truth = ground_truth_from_hil(msg, now, self.origin)
-                self.truth.put(truth)
-                if self.on_truth is not None:
+                if self.on_truth is None:
+                    self.truth.put_lazy(functools.partial(ground_truth_from_hil, msg, now, self.origin))
+                else:
+                    truth = ground_truth_from_hil(msg, now, self.origin)
+                    self.truth.put(truth)
                     self.on_truth(truth)
             elif name == "COMMAND_ACK" and int(msg.command) == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
                 self._rate_result = px4.CommandResult(int(msg.result))
