@@ -25,7 +25,7 @@ import yaml
 
 from companion.daemon.control_socket import request
 from companion.errors import CompanionError
-from companion.sim.realtime import STAND_IN_NICENESS, free_udp_port
+from companion.sim.realtime import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
@@ -42,11 +42,6 @@ def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
         cwd=ROOT,
         timeout=timeout,
     )
-
-
-def stand_in() -> None:
-    """Run the vehicle and camera niced, as `companion sim` does (they stand in for hardware)."""
-    os.nice(STAND_IN_NICENESS)
 
 
 class Notify:
@@ -174,9 +169,7 @@ class SimRig:
             "--sim-set",
             f"truth_port={self.truth_local_port}",
         ]
-        self.vehicle = subprocess.Popen(
-            args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=stand_in
-        )
+        self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def start_camera(self) -> None:
         self.camera_socket.parent.mkdir(parents=True, exist_ok=True)
@@ -188,9 +181,7 @@ class SimRig:
             "--truth-rate", "100",
             "--forward-truth", f"udpout:127.0.0.1:{self.truth_port}",
         ]  # fmt: skip
-        self.camera = subprocess.Popen(
-            args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=stand_in
-        )
+        self.camera = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def start_daemon(self, watchdog_usec: int = 2_000_000) -> None:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(watchdog_usec))

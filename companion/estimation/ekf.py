@@ -170,6 +170,13 @@ def gate_threshold(gate_sigma: float, dof: int) -> float:
 # --- the filter ----------------------------------------------------------------------------------------
 
 
+#: Unmodelled acceleration a re-lock line may have left the last accepted fix with, m/s^2.
+RELOCK_ACCELERATION_M_S2 = 1.0
+#: A re-lock must come within this of the last accepted fix when the refusals began right after it (a
+#: steady decoy would otherwise pass once the allowance above has grown), s.
+RELOCK_MAX_GAP_S = 0.5
+
+
 @dataclass(frozen=True)
 class EkfSettings:
     """What the filter is built from: the model, its noises, the gate, the history."""
@@ -348,6 +355,7 @@ class ExtendedKalmanFilter:
         )
         #: The newest fix the gate accepted (t, z, R): a re-lock line must continue from it.
         self._last_accepted_fix: tuple[float, FloatArray, FloatArray] | None = None
+        self._refusals_began_s = math.inf
         #: NIS of the last measurement handed in (NaN if it was refused before gating).
         self.last_nis = math.nan
 
@@ -568,6 +576,8 @@ class ExtendedKalmanFilter:
                 if self._last_accepted_fix is None or meas.t_s >= self._last_accepted_fix[0]:
                     self._last_accepted_fix = (meas.t_s, z, R)
             else:
+                if not self._refused_fixes:
+                    self._refusals_began_s = meas.t_s
                 self._refused_fixes.append((meas.t_s, z, R))
         if accepted:
             stats.accepted += 1
@@ -616,9 +626,16 @@ class ExtendedKalmanFilter:
         pos_floor, vel_floor = self.settings.position_reset_sigma
         if self._last_accepted_fix is not None:
             t_acc, z_acc, R_acc = self._last_accepted_fix
+            # Refusals that began right after the last good fix (no camera gap between): the line must
+            # come soon. After a gap (a dropout) the vehicle may have gone anywhere the gap allowed.
+            if self._refusals_began_s - t_acc < RELOCK_MAX_GAP_S and t_ref - t_acc > RELOCK_MAX_GAP_S:
+                return None
             J = np.hstack((np.eye(3), (t_acc - t_ref) * np.eye(3)))
             gap = z_acc - J @ theta
-            S = J @ cov @ J.T + R_acc + np.eye(3) * pos_floor**2
+            # The vehicle may have accelerated since (a take-off, a gust): the constant-velocity line may
+            # miss the last good fix by half that acceleration times the gap squared.
+            bend = 0.5 * RELOCK_ACCELERATION_M_S2 * (t_ref - t_acc) ** 2
+            S = J @ cov @ J.T + R_acc + np.eye(3) * (pos_floor**2 + bend**2)
             try:
                 jump = float(gap @ np.linalg.solve(S, gap))
             except np.linalg.LinAlgError:

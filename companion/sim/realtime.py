@@ -74,17 +74,6 @@ def sim_config(
     return load_config(path, [*scenario.set, *runtime, *overrides], sections={"vehicle": scenario.vehicle})
 
 
-#: Niceness of the processes that stand in for hardware (the vehicle, the camera).
-STAND_IN_NICENESS = 5
-
-
-def _stand_in() -> None:
-    """Lower the priority of a simulator process (run in the child before exec): on the vehicle PX4 and
-    the camera are hardware of their own, so where the simulator shares the daemon's cores the daemon is
-    served first, as it would be alone on its Pi."""
-    os.nice(STAND_IN_NICENESS)
-
-
 class VehicleProcess:
     """The ``companion vehicle-sim`` subprocess."""
 
@@ -107,9 +96,7 @@ class VehicleProcess:
         self._err = stderr_path.open("wb")
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(
-            self.args, stdout=self._err, stderr=subprocess.STDOUT, env=env, cwd=ROOT, preexec_fn=_stand_in
-        )
+        self.proc = subprocess.Popen(self.args, stdout=self._err, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
 
     def alive(self) -> bool:
         """Return whether the vehicle process still runs."""
@@ -162,9 +149,7 @@ class CameraProcess:
         self._err = stderr_path.open("wb")
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(
-            self.args, stdout=self._err, stderr=subprocess.STDOUT, env=env, cwd=ROOT, preexec_fn=_stand_in
-        )
+        self.proc = subprocess.Popen(self.args, stdout=self._err, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
 
     def alive(self) -> bool:
         """Return whether the camera process still runs."""
