@@ -46,7 +46,17 @@ class FlightRecord:
 
 
 def polyline_distance(points: FloatArray, polyline: FloatArray) -> FloatArray:
-    """Return the distance (m) from each point (M, 3) to the polyline through ``polyline`` (N, 3)."""
+    """Return the distance (m) from each point (M, 3) to the polyline through ``polyline`` (N, 3); NaN for
+    a point that is not finite (a gap in the truth), and the polyline's non-finite vertices are left out."""
+    points = np.asarray(points, dtype=np.float64)
+    polyline = np.asarray(polyline, dtype=np.float64)
+    polyline = polyline[np.all(np.isfinite(polyline), axis=1)]
+    finite = np.all(np.isfinite(points), axis=1)
+    if not np.all(finite) or len(polyline) == 0:
+        out = np.full(len(points), np.nan)
+        if len(polyline) and np.any(finite):
+            out[finite] = polyline_distance(points[finite], polyline)
+        return out
     if len(polyline) == 1:
         return np.asarray(np.linalg.norm(points - polyline[0], axis=1))
     tree = cKDTree(polyline)
