@@ -99,6 +99,10 @@ class FlightParams:
     zero_velocity_sigma_m_s: float = 0.05
 
 
+#: A gap between two ticks longer than this is a stall of the loop (not of the autopilot), s.
+LOOP_STALL_S = 0.1
+
+
 @dataclass(frozen=True)
 class AutopilotStatus:
     """What the autopilot last said about itself, as the flight core needs it."""
@@ -163,6 +167,8 @@ class FlightCore:
         self.latest_imu: ImuSample | None = None
         #: When attitude or IMU telemetry last arrived (inf: not yet, so silence is not judged before).
         self._telemetry_at_s = math.inf
+        self._last_tick_s = math.inf
+        self._telemetry_grace_until_s = -math.inf
         self._sigma_high_since: float | None = None
         self._was_landed = True
         self._airborne = False
@@ -180,6 +186,11 @@ class FlightCore:
         state = self._estimate(t, inp, notes)
         health = self.ekf.health() if self.ekf is not None else None
         self._track_ground(t, ap, state, notes)
+        if t - self._last_tick_s > LOOP_STALL_S:
+            # The loop itself stalled (the host froze, seen for 1.6 s): telemetry had no chance to arrive
+            # and is judged again once it has had max_attitude_age_s to.
+            self._telemetry_grace_until_s = t + self.params.max_attitude_age_s
+        self._last_tick_s = t
         link_ok = ap.link_ok and not self._autopilot_silent(t)
         problem = self._estimator_problem(health) if link_ok else ""
         obs = Observation(
@@ -260,7 +271,9 @@ class FlightCore:
         """Return whether the autopilot's telemetry (attitude and IMU alike) stopped ``max_attitude_age_s``
         ago after it had flowed: the link is gone (PX4 streams both at 50-100 Hz), whatever the 1 Hz
         heartbeat's timeout says yet, and that is a link loss, not a stale estimator input."""
-        return t - self._telemetry_at_s > self.params.max_attitude_age_s
+        return (
+            t - self._telemetry_at_s > self.params.max_attitude_age_s and t >= self._telemetry_grace_until_s
+        )
 
     def _zero_velocity(self, ap: AutopilotStatus) -> bool:
         """Return whether the vehicle is held still by the ground: landed, and we are not lifting it off."""
@@ -325,7 +338,7 @@ class FlightCore:
             self._sigma_high_since = None
         if not fresh and health.last_fix_age_s > p.executive.max_fix_age_s:
             return f"no fix for {health.last_fix_age_s:.1f} s"
-        if health.last_attitude_age_s > p.max_attitude_age_s:
+        if health.last_attitude_age_s > p.max_attitude_age_s and health.t_s >= self._telemetry_grace_until_s:
             # A stale input, not a filter failure: say so (the link fell behind, or PX4 stopped streaming).
             return f"autopilot attitude stale ({health.last_attitude_age_s:.2f} s old)"
         if health.consecutive_position_rejections >= p.max_consecutive_rejections:

@@ -212,6 +212,11 @@ def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_
     assert problem(None) == "no estimate yet"
     # A stale input is named as one, not as a filter that failed.
     assert problem(replace(fit, t_s=2.0, last_attitude_age_s=0.8)) == "autopilot attitude stale (0.80 s old)"
+    # After the loop itself stalled (a host freeze of 1.6 s, seen once in 30 flights) the telemetry gets
+    # max_attitude_age_s to arrive before it counts as stale.
+    core._telemetry_grace_until_s = 3.5
+    assert problem(replace(fit, t_s=3.0, last_attitude_age_s=1.58)) == ""
+    assert problem(replace(fit, t_s=3.5, last_attitude_age_s=2.08)) == "autopilot attitude stale (2.08 s old)"
 
 
 def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> None:
