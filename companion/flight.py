@@ -268,12 +268,13 @@ class FlightCore:
         return ekf.state()
 
     def _autopilot_silent(self, t: float) -> bool:
-        """Return whether the autopilot's telemetry (attitude and IMU alike) stopped ``max_attitude_age_s``
-        ago after it had flowed: the link is gone (PX4 streams both at 50-100 Hz), whatever the 1 Hz
-        heartbeat's timeout says yet, and that is a link loss, not a stale estimator input."""
-        return (
-            t - self._telemetry_at_s > self.params.max_attitude_age_s and t >= self._telemetry_grace_until_s
-        )
+        """Return whether the autopilot's telemetry (attitude and IMU alike) stopped 0.8 x
+        ``max_attitude_age_s`` ago after it had flowed: the link is gone (PX4 streams both at 50-100 Hz),
+        whatever the 1 Hz heartbeat's timeout says yet, and that is a link loss, not a stale estimator input.
+        Judged before the attitude's own staleness, so that a dead link is not named a stale attitude a few
+        milliseconds earlier."""
+        silent_s = 0.8 * self.params.max_attitude_age_s
+        return t - self._telemetry_at_s > silent_s and t >= self._telemetry_grace_until_s
 
     def _zero_velocity(self, ap: AutopilotStatus) -> bool:
         """Return whether the vehicle is held still by the ground: landed, and we are not lifting it off."""

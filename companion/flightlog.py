@@ -153,8 +153,8 @@ class FlightLogWriter:
         self._rows.append(tuple(values))
         self.max_row_depth = max(self.max_row_depth, depth + 1)
         if depth + 1 >= self.queue_rows // 2:
-            # Rows are otherwise written in batches when the writer wakes by itself (every half flush
-            # interval): waking its thread for each of 100 rows a second cost ~5 % of the daemon's CPU.
+            # Rows are otherwise written in batches when the writer wakes by itself (10 Hz): waking its
+            # thread for each of 100 rows a second cost ~5 % of the daemon's CPU.
             self._wake.set()
 
     def event(self, t_s: float, text: str, **fields: Any) -> None:
@@ -174,7 +174,10 @@ class FlightLogWriter:
     def _run(self) -> None:
         last_flush = time.monotonic()
         while True:
-            self._wake.wait(self.flush_interval_s / 2)
+            # Rows are batched (the writer wakes at 10 Hz, not per row) but the flush stays on time: a
+            # crash loses at most flush_interval_s.
+            due = last_flush + self.flush_interval_s - time.monotonic()
+            self._wake.wait(max(0.0, min(0.1, due)))
             self._wake.clear()
             stopping = self._stopping
             # Events first: a slow disk delays them behind at most the row being written.

@@ -139,14 +139,15 @@ def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_n
 ) -> None:
     rig.upload_and_start()
     rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
-    time.sleep(1.5)
+    time.sleep(2.0)
     assert rig.daemon is not None
     rig.daemon.kill()  # SIGKILL: nothing is flushed or closed on the way out
     rig.daemon.wait()
     flight = rig.flight_dirs()[-1]
     cols = read_table(flight / "flight.csv")
     route_rows = sum(1 for p in cols["phase"] if p == "route")
-    assert route_rows >= 50, "the flight log must hold the route up to (about) a second before the kill"
+    # Rows are written in 10 Hz batches and flushed every second: a kill loses at most ~1.1 s of them.
+    assert route_rows >= 80, "the flight log must hold the route up to (about) a second before the kill"
     assert make_report(flight)["rows"] == len(cols["t_s"])
 
     before = len(rig.events())
@@ -156,7 +157,10 @@ def test_that_a_killed_daemon_leaves_a_readable_log_and_the_restarted_one_does_n
     time.sleep(3.0)
     status = rig.status()
     assert status["state"] not in ("engaging", "takeoff", "route"), "it must not resume the flight by itself"
-    assert status["link"]["mode"] != "OFFBOARD"
+    # PX4 left OFFBOARD on the lost setpoints (POSCTL: down without sticks) and, once landed and disarmed,
+    # reports the user's intended mode (OFFBOARD) again: not flying it is what counts.
+    link = status["link"]
+    assert not (link["armed"] and link["mode"] == "OFFBOARD"), link
     after = rig.events()[before:]
     assert any(e.get("event") == "previous run ended during a flight; not resuming it" for e in after)
     assert not [e for e in after if e.get("event") == "autopilot request"], "no arm/OFFBOARD after a restart"
