@@ -186,8 +186,8 @@ class ExecutiveConfig(Section, frozen=True):
     #: estimate is this far above where it stood, m.
     lift_off_height_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.1
     #: The loop counts as starved of CPU (failsafe) when, over its last 200 ticks (~2 s), more than this
-    #: fraction of the 100 Hz ticks was skipped (0.5: the law ran below 50 Hz) ...
-    starved_skipped_fraction: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.5
+    #: fraction of the 100 Hz ticks was skipped (0.75: the law ran below 25 Hz; at 50 Hz it flies fine) ...
+    starved_skipped_fraction: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.75
     #: ... or the ticks' lateness p90 exceeded this, s (30 ms: commands three periods late).
     starved_late_p90_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.03
     geofence: GeofenceConfig | None = None

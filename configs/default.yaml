@@ -147,7 +147,7 @@ executive:                    # the mission state machine (companion/executive.p
   max_attitude_age_s: 0.5     # ... or when the newest autopilot attitude fused is older than this (stale telemetry), s
   sigma_grace_s: 0.3          # the position sigma must stay above max_position_sigma_m this long before it counts, s
   lift_off_height_m: 0.1      # taking off, the vehicle counts as in the air (tilt commanded, disturbance restarted) this far above its ground, m
-  starved_skipped_fraction: 0.5 # CPU starvation failsafe: over the last ~2 s more than this fraction of ticks skipped ...
+  starved_skipped_fraction: 0.75 # CPU starvation failsafe: over the last ~2 s more than this fraction of ticks skipped ...
   starved_late_p90_s: 0.03    # ... or the ticks' lateness p90 above this, s
   geofence: null              # optional box, e.g. {min_m: [-1, -1, 0], max_m: [3, 3, 2.5]} (ENU, m)
   geofence_margin_m: 0.5      # breach when outside a fence (config's or mission's) by more than this, m

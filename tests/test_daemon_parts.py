@@ -233,7 +233,8 @@ def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> Non
     # A busy machine where the law still runs at ~80 Hz, ticks 8 ms late (CI landed on it once): flown.
     assert run([(0.008, 0)] * 156 + [(0.008, 1)] * 44) == ""
     assert run([(0.035, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 35.0 ms")
-    assert run([(0.001, 2)] * 200).startswith("CPU starvation: 400 of 600 ticks skipped")
+    assert run([(0.001, 1)] * 200) == ""  # the law at 50 Hz: flown (two flights had landed on it)
+    assert run([(0.001, 4)] * 200).startswith("CPU starvation: 800 of 1000 ticks skipped")
     assert run([(0.035, 0)] * 100) == ""  # not judged before ~2 s of ticks
 
 

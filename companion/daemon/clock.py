@@ -153,7 +153,7 @@ class LoopStats:
         if tick.lateness_s > self.late_threshold_s:
             self.late += 1
 
-    def starvation(self, max_skipped_fraction: float = 0.5, max_late_p90_s: float = 0.03) -> str:
+    def starvation(self, max_skipped_fraction: float = 0.75, max_late_p90_s: float = 0.03) -> str:
         """Return why the loop is starved of CPU over its most recent ~2 s ("" when it is not): too many
         ticks skipped, or most ticks running late. A host stall of 0.1 s alone does neither, nor does a busy
         machine where the law still runs at 80 Hz with ticks 8 ms late (flown fine; CI saw it and landed
