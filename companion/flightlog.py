@@ -175,7 +175,7 @@ class FlightLogWriter:
         last_flush = time.monotonic()
         while True:
             # Rows are batched (the writer wakes at 10 Hz, not per row) but the flush stays on time: a
-            # crash loses at most flush_interval_s.
+            # crash loses at most flush_interval_s plus one 0.1 s batch.
             due = last_flush + self.flush_interval_s - time.monotonic()
             self._wake.wait(max(0.0, min(0.1, due)))
             self._wake.clear()
