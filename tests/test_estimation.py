@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -586,6 +587,21 @@ def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
     return f
 
 
+def _fly_fixes(f: ExtendedKalmanFilter, fix_at: Callable[[float], np.ndarray]) -> list[Outcome]:
+    """Return the outcomes of 1 s of hover-filter ticks from t = 0.51 s: attitude at 50 Hz, and at 20 Hz a
+    1 cm fix ``fix_at(t_fix)`` captured 50 ms before it arrives."""
+    outcomes = []
+    for k in range(51, 151):
+        t = k * 0.01
+        f.predict(t)
+        if k % 2 == 0:
+            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
+        if k % 5 == 0:
+            t_fix = t - 0.05
+            outcomes.append(f.update_position(t_fix, fix_at(t_fix), np.eye(3) * 1e-4))
+    return outcomes
+
+
 def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_velocity() -> None:
     # The vehicle was kicked: from where it hovered it moves off at 1 m/s along x while the model says it
     # hovers (a take-off kick, a setpoint PX4 flew and we did not predict). Camera fixes (1 cm) show the
@@ -594,16 +610,9 @@ def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_v
     results = {}
     for after in (0, 5):
         f = _hovering_filter(after)
-        outcomes = []
-        for k in range(51, 151):
-            t = k * 0.01
-            f.predict(t)
-            if k % 2 == 0:
-                f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
-            if k % 5 == 0:
-                t_fix = t - 0.05
-                p = np.array([1.0 * (t_fix - 0.5), 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
-                outcomes.append(f.update_position(t_fix, p, np.eye(3) * 1e-4))
+        outcomes = _fly_fixes(
+            f, lambda t_fix: np.array([1.0 * (t_fix - 0.5), 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
+        )
         results[after] = (outcomes, f.x, f.health())
     locked, _, h_locked = results[0]
     assert locked[-5:] == [Outcome.REJECTED_GATE] * 5 and h_locked.position_resets == 0
@@ -622,15 +631,7 @@ def test_that_a_steady_decoy_that_agrees_with_itself_never_re_locks_the_position
     # refused fixes alone would re-lock onto it (seen in the camera-fault flight: estimate 1.25 m off).
     rng = np.random.default_rng(5)
     f = _hovering_filter(5)
-    outcomes = []
-    for k in range(51, 151):
-        t = k * 0.01
-        f.predict(t)
-        if k % 2 == 0:
-            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
-        if k % 5 == 0:
-            p = np.array([1.0, 0.0, 1.0]) + 0.005 * rng.standard_normal(3)
-            outcomes.append(f.update_position(t - 0.05, p, np.eye(3) * 1e-4))
+    outcomes = _fly_fixes(f, lambda t_fix: np.array([1.0, 0.0, 1.0]) + 0.005 * rng.standard_normal(3))
     assert outcomes == [Outcome.REJECTED_GATE] * 20
     assert f.health().position_resets == 0 and abs(f.x[0]) < 0.05
 
