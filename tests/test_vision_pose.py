@@ -65,11 +65,13 @@ def test_that_a_good_prediction_never_yields_a_flipped_pose() -> None:
     pipeline = VisionPipeline.from_config(config)
     rng = np.random.default_rng(42)
     ambiguous = flipped_without_prediction = 0
-    for _ in range(160):
-        position, q_true = pose_at_range(rng, float(rng.uniform(1.0, 4.0)), tilt_deg=30.0, spread=0.2)
+    # Out to 4.5 m, where a blind choice goes wrong for a few percent of the views.
+    for _ in range(200):
+        position, q_true = pose_at_range(rng, float(rng.uniform(1.0, 4.5)), tilt_deg=30.0, spread=0.2)
         # A good prediction: the truth rotated by up to ~3 deg about a random axis.
         axis = rng.normal(size=3)
-        half = 0.5 * np.radians(rng.uniform(0.0, 3.0))
+        error_rad = np.radians(rng.uniform(0.0, 3.0))
+        half = 0.5 * error_rad
         q_err = np.concatenate([[np.cos(half)], np.sin(half) * axis / np.linalg.norm(axis)])
         q_predicted = quaternion_multiply(q_true, q_err)
         frame = camera.render(0.0, position, q_true)
@@ -81,7 +83,9 @@ def test_that_a_good_prediction_never_yields_a_flipped_pose() -> None:
         assert est is not None and est.alternative_rotation_co is not None
         chosen_err = rotation_angle_rad(est.T_CO.R, R_true)
         other_err = rotation_angle_rad(est.alternative_rotation_co, R_true)
-        if rotation_angle_rad(est.T_CO.R, est.alternative_rotation_co) > np.radians(2.0):
+        # Two candidates closer together than twice the prediction's error cannot be told apart by it
+        # (a 3.7 deg pair with a 2.6 deg prediction error is a coin toss, not a flip).
+        if rotation_angle_rad(est.T_CO.R, est.alternative_rotation_co) > 2.0 * error_rad + np.radians(2.0):
             ambiguous += 1
             assert chosen_err < other_err, f"flipped at {position}"
         # The same frame without a prediction: lowest reprojection error alone.

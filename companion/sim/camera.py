@@ -14,6 +14,7 @@ and Gaussian noise (seeded), and rounding to uint8.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -38,9 +39,11 @@ _CELL_TEXELS = 24
 _QUIET_ZONE_CELLS = 1
 #: Supersampling grows up to this for small planes, keeping the fine region within _FINE_ROI_PX a side.
 _MAX_SUPERSAMPLE = 16
-_FINE_ROI_PX = 512
+_FINE_ROI_PX = 256
 #: Planes closer to the camera than this are not drawn, m.
 _NEAR_M = 0.01
+#: Noisy static-scene frames rendered once; each frame's background is one of them.
+_BACKGROUND_BANK = 16
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,11 @@ class TexturedPlane:
         )
         xy = uv @ self.texture_to_plane.T
         return np.column_stack([xy[:, 0], xy[:, 1], np.zeros(4)])
+
+    @functools.cached_property
+    def texture_with_alpha(self) -> Float32Array:
+        """Return the texture as (H, W, 2) float32: reflectance and coverage 1 (what the warp draws)."""
+        return np.asarray(cv2.merge([self.texture, np.ones_like(self.texture)]), dtype=np.float32)
 
 
 def marker_plane(spec: MarkerSpec, dictionary_name: str) -> TexturedPlane:
@@ -138,7 +146,14 @@ class RenderSettings:
 
 
 class PlaneRenderer:
-    """Renders textured planes at given poses T_CO into images of one camera."""
+    """Renders textured planes at given poses T_CO into images of one camera.
+
+    Without lens distortion only the pixels the planes can change are computed per frame: the planes'
+    bounding box grown by the blur radius. The rest of the image is one of ``_BACKGROUND_BANK`` frames of
+    the static scene, blurred and with their own noise, rendered once (never the same one twice in a row,
+    so a frame is never pixel-identical to the previous one, as no real sensor's is). The result equals
+    the full-frame pipeline's except for which noise sample each background pixel carries.
+    """
 
     def __init__(self, calibration: CameraCalibration, settings: RenderSettings) -> None:
         self.calibration = calibration
@@ -151,15 +166,72 @@ class PlaneRenderer:
         self._distortion_maps: tuple[Float32Array, Float32Array] | None = None
         if calibration.has_distortion:
             self._distortion_maps = _distortion_maps(calibration)
+        # Covers OpenCV's Gaussian kernel for float images (size round(8 sigma + 1) | 1).
+        self._blur_radius_px = (
+            math.ceil(4.0 * settings.blur_sigma_px) + 1 if settings.blur_sigma_px > 0 else 0
+        )
+        self._bank: list[UInt8Array] = []
+        self._last_bank_index = -1
 
     def render(self, planes: Sequence[TexturedPlane], T_CO: Pose) -> UInt8Array:
         """Return the uint8 grayscale image (H, W) of the planes, object frame at T_CO in the camera."""
-        s = self.settings
+        if self._distortion_maps is not None:
+            return self._render_full_frame(planes, T_CO)
+        K = self.calibration.camera_matrix
+        w, h = self.calibration.image_size
+        image = self._background_frame()
+        drawn = [(plane, box) for plane in planes if (box := _footprint(plane, T_CO, K, (w, h))) is not None]
+        if not drawn:
+            return image
+        r = self._blur_radius_px
+        x0 = min(box[0] for _, box in drawn)
+        y0 = min(box[1] for _, box in drawn)
+        x1 = max(box[2] for _, box in drawn)
+        y1 = max(box[3] for _, box in drawn)
+        # The blur spreads the planes r px beyond their box; its values there need the scene r px further.
+        ox0, oy0, ox1, oy1 = max(x0 - r, 0), max(y0 - r, 0), min(x1 + r, w), min(y1 + r, h)
+        ix0, iy0, ix1, iy1 = max(x0 - 2 * r, 0), max(y0 - 2 * r, 0), min(x1 + 2 * r, w), min(y1 + 2 * r, h)
+        reflectance = self._background[iy0:iy1, ix0:ix1].copy()
+        for plane, box in drawn:
+            _draw_plane(reflectance, (ix0, iy0), plane, box, T_CO, K, self.settings)
+        region = self._expose(reflectance, self._illumination[iy0:iy1, ix0:ix1])
+        region = region[oy0 - iy0 : oy1 - iy0, ox0 - ix0 : ox1 - ix0]
+        image[oy0:oy1, ox0:ox1] = self._quantise(region)
+        return image
+
+    def _expose(self, reflectance: Float32Array, illumination: Float32Array) -> Float32Array:
+        """Return grey levels (float) of a reflectance image under the lighting, blurred by the lens."""
+        image = reflectance * illumination
+        if self.settings.blur_sigma_px > 0.0:
+            image = np.asarray(cv2.GaussianBlur(image, (0, 0), self.settings.blur_sigma_px), dtype=np.float32)
+        return image
+
+    def _quantise(self, grey: Float32Array) -> UInt8Array:
+        """Return the uint8 pixels of float grey levels with the sensor's noise (fresh samples) added."""
+        if self.settings.noise_sigma > 0.0:
+            grey = grey + self.settings.noise_sigma * self._rng.standard_normal(grey.shape, dtype=np.float32)
+        return np.asarray(np.clip(np.rint(grey), 0, 255).astype(np.uint8))
+
+    def _background_frame(self) -> UInt8Array:
+        """Return a copy of a noisy static-scene frame from the bank, never the previous one."""
+        if not self._bank:
+            static = self._expose(self._background, self._illumination)
+            self._bank = [self._quantise(static) for _ in range(_BACKGROUND_BANK)]
+        i = int(self._rng.integers(len(self._bank) - 1))
+        if i >= self._last_bank_index >= 0:
+            i += 1
+        self._last_bank_index = i
+        return self._bank[i].copy()
+
+    def _render_full_frame(self, planes: Sequence[TexturedPlane], T_CO: Pose) -> UInt8Array:
+        """Return the image drawn over the whole frame (needed when lens distortion remaps every pixel)."""
+        K = self.calibration.camera_matrix
         w, h = self.calibration.image_size
         reflectance = self._background.copy()
-        K = self.calibration.camera_matrix
         for plane in planes:
-            _draw_plane(reflectance, plane, T_CO, K, s)
+            box = _footprint(plane, T_CO, K, (w, h))
+            if box is not None:
+                _draw_plane(reflectance, (0, 0), plane, box, T_CO, K, self.settings)
         if self._distortion_maps is not None:
             reflectance = np.asarray(
                 cv2.remap(
@@ -167,12 +239,7 @@ class PlaneRenderer:
                 ),
                 dtype=np.float32,
             )
-        image = reflectance * self._illumination
-        if s.blur_sigma_px > 0.0:
-            image = np.asarray(cv2.GaussianBlur(image, (0, 0), s.blur_sigma_px), dtype=np.float32)
-        if s.noise_sigma > 0.0:
-            image += s.noise_sigma * self._rng.standard_normal((h, w), dtype=np.float32)
-        return np.asarray(np.clip(np.rint(image), 0, 255).astype(np.uint8))
+        return self._quantise(self._expose(reflectance, self._illumination))
 
 
 def _background(size: tuple[int, int], s: RenderSettings, rng: np.random.Generator) -> Float32Array:
@@ -200,26 +267,41 @@ def _background(size: tuple[int, int], s: RenderSettings, rng: np.random.Generat
     return image
 
 
-def _draw_plane(
-    reflectance: Float32Array, plane: TexturedPlane, T_CO: Pose, K: FloatArray, s: RenderSettings
-) -> None:
-    """Composite one plane into the reflectance image, anti-aliased by supersampling."""
+def _footprint(
+    plane: TexturedPlane, T_CO: Pose, K: FloatArray, size: tuple[int, int]
+) -> tuple[int, int, int, int] | None:
+    """Return the pixel box (x0, y0, x1, y1), end exclusive, a plane covers in the image; None if unseen."""
     T_CP = T_CO.compose(plane.T_OP)
     normal_c = T_CP.R @ plane.face_normal_p
     if float(normal_c @ T_CP.t_m) >= 0.0:
-        return  # seen from behind (or edge-on)
+        return None  # seen from behind (or edge-on)
     outline_c = T_CP.apply(plane.outline_p())
     if np.any(outline_c[:, 2] <= _NEAR_M):
-        return
+        return None
     uv = outline_c[:, :2] / outline_c[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
-    h, w = reflectance.shape
+    w, h = size
     x0 = max(math.floor(uv[:, 0].min()) - 1, 0)
     y0 = max(math.floor(uv[:, 1].min()) - 1, 0)
     x1 = min(math.ceil(uv[:, 0].max()) + 2, w)
     y1 = min(math.ceil(uv[:, 1].max()) + 2, h)
     if x1 <= x0 or y1 <= y0:
-        return
-    # Finer for small planes (their edges matter most; the cost stays ~0.25 Mpx): edge positions come out
+        return None
+    return x0, y0, x1, y1
+
+
+def _draw_plane(
+    reflectance: Float32Array,
+    origin_px: tuple[int, int],
+    plane: TexturedPlane,
+    box: tuple[int, int, int, int],
+    T_CO: Pose,
+    K: FloatArray,
+    s: RenderSettings,
+) -> None:
+    """Composite one plane into a reflectance image whose pixel (0, 0) is image pixel ``origin_px``."""
+    T_CP = T_CO.compose(plane.T_OP)
+    x0, y0, x1, y1 = box
+    # Finer for small planes (their edges matter most; the cost stays ~65 kpx): edge positions come out
     # within ~0.03 px / (S / 4) for axis-aligned edges, the worst case.
     S = max(s.supersample, min(_MAX_SUPERSAMPLE, _FINE_ROI_PX // max(x1 - x0, y1 - y0)))
     # Plane (x, y, 1) -> image pixel: K [r1 r2 t]; texture -> plane: texture_to_plane; image -> fine ROI:
@@ -228,15 +310,20 @@ def _draw_plane(
     to_roi = np.array([[S, 0.0, (S - 1) / 2 - S * x0], [0.0, S, (S - 1) / 2 - S * y0], [0.0, 0.0, 1.0]])
     H = to_roi @ H_plane @ plane.texture_to_plane
     size = ((x1 - x0) * S, (y1 - y0) * S)
-    rgba = cv2.merge([plane.texture, np.ones_like(plane.texture)])
     fine = cv2.warpPerspective(
-        rgba, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0, 0.0)
+        plane.texture_with_alpha,
+        H,
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0.0, 0.0),
     )
     coarse = cv2.resize(fine, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
     value, alpha = coarse[..., 0], coarse[..., 1]
     # The texture's 0..1 maps to the configured black..white print; alpha = coverage of the pixel.
     printed = s.black * alpha + (s.white - s.black) * value
-    roi = reflectance[y0:y1, x0:x1]
+    ox, oy = origin_px
+    roi = reflectance[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
     roi *= 1.0 - alpha
     roi += printed
 

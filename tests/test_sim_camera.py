@@ -1,0 +1,42 @@
+"""The synthetic camera's renderer: drawing only around the markers gives the full-frame image."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.sim.camera import SyntheticCamera
+from tests.vision_fixtures import CAMERA_Z_M, external_config, pose_at_range
+
+
+def _full_frame(camera: SyntheticCamera, position: np.ndarray, q: np.ndarray) -> np.ndarray:
+    renderer = camera._renderer
+    T_CO = camera.geometry.object_in_camera(position, q)
+    return renderer._render_full_frame(camera._planes, T_CO)
+
+
+def test_that_the_region_rendered_image_equals_the_full_frame_render_with_blur_and_lighting() -> None:
+    config = external_config(
+        "camera.synthetic.illumination_gradient=0.3", "camera.synthetic.clutter=40", noise=0.0, blur=1.2
+    )
+    camera = SyntheticCamera.from_config(config)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        position, q = pose_at_range(rng, float(rng.uniform(1.0, 3.0)))
+        fast = camera.render_image(position, q).astype(int)
+        full = _full_frame(camera, position, q).astype(int)
+        assert np.abs(fast - full).max() <= 1  # float rounding of the same sums at .5
+        assert np.count_nonzero(fast != full) <= 10
+
+
+def test_that_noise_is_fresh_over_the_marker_and_no_two_frames_in_a_row_are_identical() -> None:
+    camera = SyntheticCamera.from_config(external_config(noise=2.0, blur=0.5))
+    position, q = np.array([0.0, 0.0, CAMERA_Z_M - 2.05]), np.array([1.0, 0.0, 0.0, 0.0])
+    frames = [camera.render_image(position, q) for _ in range(40)]
+    for a, b in zip(frames, frames[1:], strict=False):
+        assert np.any(a != b)
+    centre = np.array([f[230:250, 310:330].astype(float) for f in frames])
+    # Gaussian noise of 2 grey levels, rounded: per-pixel std over the frames near 2, never 0.
+    assert 1.6 < float(np.median(centre.std(axis=0))) < 2.4
+    away = SyntheticCamera.from_config(external_config(noise=2.0)).render_image
+    empty = [away(np.array([50.0, 50.0, 1.0]), q) for _ in range(5)]
+    assert all(np.any(a != b) for a, b in zip(empty, empty[1:], strict=False))
