@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from companion.sim.camera import SyntheticCamera
@@ -32,11 +34,11 @@ def test_that_noise_is_fresh_over_the_marker_and_no_two_frames_in_a_row_are_iden
     camera = SyntheticCamera.from_config(external_config(noise=2.0, blur=0.5))
     position, q = np.array([0.0, 0.0, CAMERA_Z_M - 2.05]), np.array([1.0, 0.0, 0.0, 0.0])
     frames = [camera.render_image(position, q) for _ in range(40)]
-    for a, b in zip(frames, frames[1:], strict=False):
+    for a, b in itertools.pairwise(frames):
         assert np.any(a != b)
     centre = np.array([f[230:250, 310:330].astype(float) for f in frames])
     # Gaussian noise of 2 grey levels, rounded: per-pixel std over the frames near 2, never 0.
     assert 1.6 < float(np.median(centre.std(axis=0))) < 2.4
     away = SyntheticCamera.from_config(external_config(noise=2.0)).render_image
     empty = [away(np.array([50.0, 50.0, 1.0]), q) for _ in range(5)]
-    assert all(np.any(a != b) for a, b in zip(empty, empty[1:], strict=False))
+    assert all(np.any(a != b) for a, b in itertools.pairwise(empty))
