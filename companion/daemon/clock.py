@@ -14,6 +14,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
+
 
 class Clock(Protocol):
     """A source of time in seconds and a way to wait for a moment on it."""
@@ -177,25 +179,31 @@ class LoopStats:
         self._work.append(seconds)
 
     @staticmethod
-    def _pct(values: deque[float], q: float) -> float:
+    def _pcts(values: deque[float], qs: tuple[float, ...]) -> list[float]:
+        """Return the nearest-rank percentiles ``qs`` of the values (NaN each when there are none)."""
         if not values:
-            return math.nan
-        s = sorted(values)
-        return s[min(len(s) - 1, round(q / 100.0 * (len(s) - 1)))]
+            return [math.nan] * len(qs)
+        # One partition for all of them: a status poll sorted 6000 floats five times (~5 % of the CPU).
+        a = np.fromiter(values, dtype=np.float64, count=len(values))
+        ranks = [min(len(a) - 1, round(q / 100.0 * (len(a) - 1))) for q in qs]
+        a.partition(ranks)
+        return [float(a[r]) for r in ranks]
 
     def summary(self) -> dict[str, float]:
         """Return lateness p50/p90/p99 and work p50/p99 in ms, and the tick counters."""
         ms = 1000.0
+        late50, late90, late99 = self._pcts(self._lateness, (50, 90, 99))
+        work50, work99 = self._pcts(self._work, (50, 99))
         return {
             "ticks": float(self.ticks),
             "late_ticks": float(self.late),
             "skipped_ticks": float(self.skipped),
             "extra_ticks": float(self.extra),
-            "lateness_p50_ms": self._pct(self._lateness, 50) * ms,
-            "lateness_p90_ms": self._pct(self._lateness, 90) * ms,
-            "lateness_p99_ms": self._pct(self._lateness, 99) * ms,
-            "work_p50_ms": self._pct(self._work, 50) * ms,
-            "work_p99_ms": self._pct(self._work, 99) * ms,
+            "lateness_p50_ms": late50 * ms,
+            "lateness_p90_ms": late90 * ms,
+            "lateness_p99_ms": late99 * ms,
+            "work_p50_ms": work50 * ms,
+            "work_p99_ms": work99 * ms,
         }
 
 
