@@ -4,13 +4,10 @@ They need ``COMPANION_PX4_BUILD`` (a PX4-Autopilot ``build/px4_sitl_default`` di
 UDP ports (14540, 14580, 19410, 19450, ...): on a shared machine run them in a private network namespace,
 ``unshare -n bash -c 'ip link set lo up; pytest -m px4'``. Without a build they are skipped, never passed.
 
-Today the first test fails: no flight of the daemon has completed route A on PX4 SITL on this project's
-shared 2-core VM (0 of 18 with main as of e832df7, host load 5-12: its CPU-starvation failsafe or a stale
-autopilot attitude; README "Running against PX4 SITL"), so its bounds could not be set from a measured
-flight. They ask for what the project exists for on this test, about twice as good as PX4's own position
-controller on vision-quality state (``python -m bench --only px4``, 4 flights at V = 0.4: tracking RMS
-190-265 mm, median 217; max 320-452 mm, median 365; hover std 25-45 mm, median 35). Set them from the
-daemon's figures once it flies.
+The bounds are about twice as good as PX4's own position controller on vision-quality state (``python -m
+bench --only px4``, 4 flights at V = 0.4: tracking RMS 190-265 mm, max 320-452 mm, hover std 25-45 mm) and
+above what the daemon measured on this 2-core VM (route A: tracking RMS 40-61 mm, max 86-133 mm; README
+"Running against PX4 SITL"): a flight that completes inside them flies better than PX4 alone.
 """
 
 from __future__ import annotations
@@ -35,6 +32,8 @@ pytestmark = [pytest.mark.px4, pytest.mark.slow]
 HOVER_STD_MAX_M = 0.02
 TRACK_RMS_MAX_M = 0.10
 TRACK_MAX_MAX_M = 0.18
+#: With 200 ms fades: the embedded vehicle's worst fade moves it ~0.08 m more (README "Uplink fades").
+FADE_TRACK_MAX_MAX_M = 0.25
 
 
 @pytest.fixture(scope="module")
@@ -86,12 +85,17 @@ def test_that_the_daemon_flies_route_a_on_px4_sitl_within_the_bounds(
         assert (flight / name).exists(), name
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the MAVSDK backend does not complete route A on PX4 SITL yet (its own issue; here 0 of 4: it "
-    "engages OFFBOARD and takes off, then lands on the daemon's CPU-starvation failsafe): README "
-    '"Running against PX4 SITL"',
-)
 def test_that_the_mavsdk_backend_flies_route_a_on_px4_sitl(px4_build: Px4Build, tmp_path: Path) -> None:
     proc, m = _fly(px4_build, tmp_path, "--set", "link.backend=mavsdk")
     assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
+
+
+def test_that_200_ms_link_fades_on_px4_sitl_leave_route_a_flown(px4_build: Px4Build, tmp_path: Path) -> None:
+    # The loss-burst flight of tests/test_faults_daemon.py on real PX4: 200 ms fades in both directions, one
+    # every 5 s on average, injected in the daemon's link. An uplink fade is PX4 holding the last setpoint
+    # (its offboard timeout COM_OF_LOSS_T is 1 s); the route must still end "route complete".
+    faults = ("enabled=true", "seed=8", "burst_per_s=0.2", "burst_ms=200.0")
+    proc, m = _fly(px4_build, tmp_path, *[a for f in faults for a in ("--set", f"link.faults.{f}")])
+    assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
+    assert m["track_rms_m"] <= TRACK_RMS_MAX_M
+    assert m["track_max_m"] <= FADE_TRACK_MAX_MAX_M
