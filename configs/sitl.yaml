@@ -37,6 +37,14 @@ camera:
   socket: /tmp/companion-sitl/camera.sock
   fps: 20.0
 
+estimator:
+  process_noise:
+    # PX4's own attitude estimate (EKF2, which the filter fuses as the autopilot attitude) wanders from the truth
+    # by 0.4-1.3 deg over 1.6-4 s on SIH; the disturbance states must follow the acceleration that tilt error
+    # makes (0.1-0.2 m/s^2). Route A on real PX4: RMS 40-61 mm at the default 0.05, 16-21 mm at 0.6 (hover
+    # 7-9 mm), 16-22 mm but hover 10-17 mm and one take-off lost at 1.0 (README "Running against PX4 SITL").
+    disturbance_m_s2_per_rt_s: 0.6
+
 control:
   law: full_order             # the model above carries PX4's 50 ms attitude delay: the law predicts across it
 

@@ -24,6 +24,7 @@ from companion.sim.flight import FlightSimResult, PipelineTiming, fly
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_HOP = ROOT / "configs" / "missions" / "short-hop.yaml"
+SITL_CONFIG = ROOT / "configs" / "sitl.yaml"
 N_TAKEOFFS = 30
 
 
@@ -42,8 +43,17 @@ def _timing(seed: int) -> PipelineTiming:
 
 
 def _take_off(seed: int) -> FlightSimResult:
-    scenario = "sih-quad" if seed % 3 == 2 else "paper-fig4"  # the PX4-like vehicle too (1 kg, 50 ms delay)
-    return fly(scenario, SHORT_HOP, seed=seed, timing=_timing(seed), stop_at_route=True, timeout_s=40.0)
+    # The PX4-like vehicle too (1 kg, 50 ms delay, EKF2's tilt error), with the config users fly it with.
+    sih = seed % 3 == 2
+    return fly(
+        "sih-quad" if sih else "paper-fig4",
+        SHORT_HOP,
+        seed=seed,
+        config_path=SITL_CONFIG if sih else None,
+        timing=_timing(seed),
+        stop_at_route=True,
+        timeout_s=40.0,
+    )
 
 
 @pytest.mark.slow
@@ -58,10 +68,13 @@ def test_that_every_one_of_thirty_take_offs_with_varied_seeds_and_timing_reaches
         assert grounded.any(), f"seed {seed}: the take-off never went through the ground phases"
         # The vehicle leaves the ground level: no tilt is commanded while it stands on it.
         assert np.all(np.abs(tr["cmd"][grounded]) == 0.0), f"seed {seed}: tilt commanded on the ground"
-        # And it leaves it where it stood: the lift-off drifts no more than a few centimetres.
+        # And it leaves it where it stood: the lift-off drifts no more than a few centimetres. On sih-quad
+        # PX4 flies its own attitude estimate, up to ~2 deg off the truth, until the disturbance states have
+        # seen the push: real PX4 lift-offs of route A drifted 58-132 mm (16 flights), hence 0.15 m there.
         route_start = int(np.argmax(tr["state"] == FlightState.ROUTE.value))
         drift = np.linalg.norm(tr["true"][:route_start, :2] - tr["true"][0, :2], axis=1)
-        assert float(np.max(drift[tr["t"][:route_start] < r.first("at the route's start") - 2.0])) < 0.1
+        bound = 0.15 if seed % 3 == 2 else 0.1
+        assert float(np.max(drift[tr["t"][:route_start] < r.first("at the route's start") - 2.0])) < bound
 
 
 @pytest.mark.slow

@@ -17,8 +17,10 @@ from companion.link import px4
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.telemetry import GeodeticOrigin, LandedState, ground_truth_from_hil, project_to_local
 from companion.sim.failsafe import NavState, offboard_loss_state
-from companion.sim.scenarios import WindSpec
+from companion.sim.scenarios import AttitudeSensorSpec, WindSpec
+from companion.sim.sensors import AttitudeEstimateError
 from companion.sim.vehicle import SimulatedVehicle, VehicleSimConfig
+from companion.state import EUL
 
 DT = 1.0 / 250.0
 ACCEPTED = dialect.MAV_RESULT_ACCEPTED
@@ -514,3 +516,42 @@ def test_that_the_plant_is_the_configured_one_with_its_delay() -> None:
     run(v, 0.4, thrust=0.49, euler_ned=(0.2, 0.0, yaw))
     assert v.x[6] == pytest.approx(0.2, abs=0.04)
     assert math.isfinite(v.x[0])
+
+
+def test_that_the_attitude_estimate_error_is_gauss_markov_with_its_sigma_and_correlation_time() -> None:
+    spec = AttitudeSensorSpec(estimate_error_deg=(1.0, 0.5), estimate_error_correlation_s=2.0)
+    error = AttitudeEstimateError(spec, np.random.default_rng(1))
+    samples = []
+    for _ in range(100_000):  # 1000 s at 10 ms: ~500 correlation times
+        error.step(0.01)
+        samples.append(error.value_rad.copy())
+    b = np.degrees(np.array(samples))
+    assert b.std(axis=0) == pytest.approx([1.0, 0.5], rel=0.1)
+    lag = 200  # 2 s: one correlation time
+    rho = [float(np.corrcoef(b[:-lag, i], b[lag:, i])[0, 1]) for i in range(2)]
+    assert rho == pytest.approx([math.exp(-1.0)] * 2, abs=0.08)
+
+
+def test_that_the_autopilot_flies_its_attitude_estimate_and_reports_the_estimate_not_the_truth() -> None:
+    # PX4's attitude controller drives its EKF2 estimate to the setpoint: with a tilt error b, a level
+    # command leaves the vehicle tilted by -b while ATTITUDE (the estimate) says level. (A slow error here:
+    # the attitude loop follows it with its lag.)
+    base = sih_quad_scenario()
+    attitude = msgspec.structs.replace(
+        base.sensors.attitude, sigma_deg=0.0, estimate_error_deg=(1.5, 1.0), estimate_error_correlation_s=60.0
+    )
+    scenario = msgspec.structs.replace(base, sensors=msgspec.structs.replace(base.sensors, attitude=attitude))
+    v = SimulatedVehicle(scenario, VehicleSimConfig(seed=2))
+    hover(v, 1.0)
+    tilts, reported, errors = [], [], []
+    for _ in range(100):
+        run(v, 0.05, thrust=0.49, euler_ned=(0.0, 0.0, v.x[8]))
+        msg = v.surface._stream_message(dialect.MAVLINK_MSG_ID_ATTITUDE)
+        assert msg is not None
+        tilts.append(v.x[EUL][0:2].copy())
+        reported.append((msg.roll, msg.pitch))
+        errors.append(v.attitude_error.value_rad.copy())
+    tilt, rep, err = (np.degrees(np.array(a)) for a in (tilts, reported, errors))
+    assert float(np.abs(err).max()) > 0.5  # the error is there ...
+    assert float(np.abs(tilt + err).max()) < 0.3  # ... the truth flies minus it (the loop lags a little)
+    assert float(np.abs(rep).max()) < 0.3  # ... and the autopilot reports what it flew: level

@@ -368,6 +368,7 @@ class MavlinkSurface:
             return self.heartbeat()
         if msg_id in (dialect.MAVLINK_MSG_ID_ATTITUDE, dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
             euler = x[EUL] + self._att_sigma * rng.standard_normal(3)
+            euler[0:2] += v.attitude_error.value_rad  # the autopilot reports its estimate
             rates = frames.body_rates_from_euler_rates(
                 x[EUL], x[EUL_RATE]
             ) + self._rate_sigma * rng.standard_normal(3)
@@ -400,7 +401,9 @@ class MavlinkSurface:
                 return None
             R = frames.rotation_matrix_from_euler(x[EUL])
             v_body = R.T @ x[VEL]
-            q = frames.quaternion_from_euler(x[EUL])
+            estimated = x[EUL].copy()
+            estimated[0:2] += v.attitude_error.value_rad
+            q = frames.quaternion_from_euler(estimated)
             rates = frames.body_rates_from_euler_rates(x[EUL], x[EUL_RATE])
             nan21 = [math.nan] * 21
             return dialect.MAVLink_odometry_message(

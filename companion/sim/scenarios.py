@@ -94,12 +94,21 @@ class CameraSensorSpec(Section, frozen=True):
     outliers_at_s: list[float] = msgspec.field(default_factory=list)
 
 
+_ErrorDeg = Annotated[float, msgspec.Meta(ge=0.0, le=10.0)]
+
+
 class AttitudeSensorSpec(Section, frozen=True):
     """The autopilot's attitude and body-rate telemetry (0.5 deg, 0.01 rad/s, 50 Hz)."""
 
     sigma_deg: Annotated[float, msgspec.Meta(ge=0.0)] = 0.5
     rate_sigma_rad_s: Annotated[float, msgspec.Meta(ge=0.0)] = 0.01
     rate_hz: Positive = 50.0
+    #: The autopilot's own attitude estimate error (EKF2's tilt error), roll and pitch, deg: a Gauss-Markov
+    #: process of this standard deviation and correlation time. PX4's attitude controller tracks its
+    #: estimate, so the true attitude is the command minus this error, and ATTITUDE reports the truth plus
+    #: it. Real-time vehicle (`companion vehicle-sim`) only; 0: a perfect estimate.
+    estimate_error_deg: tuple[_ErrorDeg, _ErrorDeg] = (0.0, 0.0)
+    estimate_error_correlation_s: Positive = 3.0
 
 
 class StateNoiseSpec(Section, frozen=True):

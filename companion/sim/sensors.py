@@ -102,6 +102,29 @@ class AttitudeSensor:
         return [(t_s, sample)]
 
 
+class AttitudeEstimateError:
+    """The autopilot's attitude estimate error (roll, pitch; rad): first-order Gauss-Markov per axis.
+
+    ``b' = -b / tau + sigma sqrt(2 / tau) w``, stepped exactly (its stationary standard deviation is sigma);
+    it starts drawn from the stationary distribution, as a filter that has run since boot would be.
+    """
+
+    def __init__(self, spec: AttitudeSensorSpec, rng: np.random.Generator) -> None:
+        self.sigma_rad = np.radians(np.asarray(spec.estimate_error_deg, dtype=np.float64))
+        self.tau_s = spec.estimate_error_correlation_s
+        self.rng = rng
+        self.enabled = bool(np.any(self.sigma_rad > 0.0))
+        self.value_rad = self.sigma_rad * rng.standard_normal(2) if self.enabled else np.zeros(2)
+
+    def step(self, dt_s: float) -> None:
+        """Advance the error by ``dt_s``."""
+        if not self.enabled:
+            return
+        a = math.exp(-dt_s / self.tau_s)
+        kick = self.sigma_rad * math.sqrt(1.0 - a * a) * self.rng.standard_normal(2)
+        self.value_rad = a * self.value_rad + kick
+
+
 class SensorSuite:
     """Both sensors and the messages in flight, delivered in arrival order."""
 

@@ -31,6 +31,7 @@ from companion.sim.mavlink_surface import MavlinkSurface
 from companion.sim.physics import SihPhysics
 from companion.sim.px4_params import Px4Params
 from companion.sim.scenarios import Scenario
+from companion.sim.sensors import AttitudeEstimateError
 from companion.sim.sih_truth import hil_state_quaternion, sih_origin
 from companion.sim.vehicle_config import VehicleSimConfig
 from companion.state import EUL, POS, VEL
@@ -86,6 +87,9 @@ class SimulatedVehicle:
             x0=x,
         )
         self._delay = CommandDelay(self.plant.attitude.delay_s, [0.0, 0.0, 0.0, x[8]])
+        #: EKF2's tilt error: the attitude loop flies the estimate, ATTITUDE reports it (own random stream).
+        error_rng = np.random.default_rng([config.seed, 7])
+        self.attitude_error = AttitudeEstimateError(scenario.sensors.attitude, error_rng)
         self.setpoint_log: deque[tuple[float, float]] = deque(maxlen=200_000)
         self.surface = MavlinkSurface(self)
 
@@ -171,6 +175,9 @@ class SimulatedVehicle:
         cmd = self.flight_modes.command(dt_s, c.nav_state, c.armed, self.physics.x, self.land, c.home_ned)
         self._delay.push(t, cmd.u)
         u = self._delay.applied(t).copy()
+        self.attitude_error.step(dt_s)
+        # PX4's attitude controller drives its estimate (truth + error) to the command: the truth lands short.
+        u[1:3] -= self.attitude_error.value_rad
         if not c.armed or c.nav_state is NavState.TERMINATION:
             u[0] = 0.0
         self.physics.step(t, dt_s, u, torque=u[0] > 0.0)

@@ -11,3 +11,10 @@ reference:
   position_m: [0.0, 0.0, 1.0]
   duration_s: 60.0
 settle_s: 5.0
+sensors:
+  attitude:
+    # EKF2's tilt error on SIH (its IMU noise 0.5 / 1.7 m/s^2, no bias): ATTITUDE minus SIH's truth over four
+    # real PX4 v1.16 flights of route A and the identify zig-zag had std 0.70-1.29 deg roll, 0.42-0.71 pitch,
+    # falling to 1/e in 1.6-4.0 s (README "Running against PX4 SITL").
+    estimate_error_deg: [0.9, 0.55]
+    estimate_error_correlation_s: 3.0
