@@ -106,7 +106,8 @@ class AttitudeSensorSpec(Section, frozen=True):
     #: The autopilot's own attitude estimate error (EKF2's tilt error), roll and pitch, deg: a Gauss-Markov
     #: process of this standard deviation and correlation time. PX4's attitude controller tracks its
     #: estimate, so the true attitude is the command minus this error, and ATTITUDE reports the truth plus
-    #: it. Real-time vehicle (`companion vehicle-sim`) only; 0: a perfect estimate.
+    #: it. Flown by the PX4-like SimulatedVehicle (`companion vehicle-sim`, companion.sim.flight); the
+    #: estimator-only lockstep (companion.sim.lockstep's sensors) ignores it. 0: a perfect estimate.
     estimate_error_deg: tuple[_ErrorDeg, _ErrorDeg] = (0.0, 0.0)
     estimate_error_correlation_s: Positive = 3.0
 
