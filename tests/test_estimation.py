@@ -587,11 +587,14 @@ def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
     return f
 
 
-def _fly_fixes(f: ExtendedKalmanFilter, fix_at: Callable[[float], np.ndarray]) -> list[Outcome]:
-    """Return the outcomes of 1 s of hover-filter ticks from t = 0.51 s: attitude at 50 Hz, and at 20 Hz a
-    1 cm fix ``fix_at(t_fix)`` captured 50 ms before it arrives."""
+def _fly_fixes(
+    f: ExtendedKalmanFilter, fix_at: Callable[[float], np.ndarray], first_tick: int = 51, ticks: int = 100
+) -> list[Outcome]:
+    """Return the outcomes of ``ticks`` hover-filter ticks of 10 ms from tick ``first_tick`` (t = 0.51 s):
+    attitude at 50 Hz, and at 20 Hz a fix ``fix_at(t_fix)`` (1 cm covariance) captured 50 ms before it
+    arrives."""
     outcomes = []
-    for k in range(51, 151):
+    for k in range(first_tick, first_tick + ticks):
         t = k * 0.01
         f.predict(t)
         if k % 2 == 0:
@@ -639,26 +642,18 @@ def test_that_a_steady_decoy_that_agrees_with_itself_never_re_locks_the_position
 def test_that_a_lone_decoy_and_scattered_fixes_never_re_lock_the_position() -> None:
     rng = np.random.default_rng(4)
     f = _hovering_filter(5)
-    scattered = []
-    for k in range(51, 251):
-        t = k * 0.01
-        f.predict(t)
-        if k % 2 == 0:
-            f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
-        if k % 5 == 0:
-            t_fix = t - 0.05
-            if k < 150:  # the vehicle's own fixes, with one decoy 1 m off among them
-                p = np.array([0.0, 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
-                if k == 100:
-                    p = p + np.array([1.0, 0.0, 0.0])
-            else:  # then only fixes scattered 0.5 m around (a broken detector): no line through them
-                p = np.array([0.0, 0.0, 1.0]) + 0.5 * rng.standard_normal(3)
-            outcome = f.update_position(t_fix, p, np.eye(3) * 1e-4)
-            if k >= 150:
-                scattered.append(outcome)
-            if k == 145:
-                assert f.health().position_rejected == 1  # the decoy, alone
-                assert np.linalg.norm(f.x[:3] - [0.0, 0.0, 1.0]) < 0.02
+
+    def own_fixes_and_a_decoy(t_fix: float) -> np.ndarray:
+        p = np.array([0.0, 0.0, 1.0]) + 0.01 * rng.standard_normal(3)
+        return p + np.array([1.0, 0.0, 0.0]) if abs(t_fix - 0.95) < 1e-9 else p  # one decoy 1 m off
+
+    _fly_fixes(f, own_fixes_and_a_decoy, first_tick=51, ticks=99)
+    assert f.health().position_rejected == 1  # the decoy, alone
+    assert np.linalg.norm(f.x[:3] - [0.0, 0.0, 1.0]) < 0.02
+    # Then only fixes scattered 0.5 m around (a broken detector): no line through them.
+    scattered = _fly_fixes(
+        f, lambda _t: np.array([0.0, 0.0, 1.0]) + 0.5 * rng.standard_normal(3), first_tick=150, ticks=101
+    )
     assert f.health().position_resets == 0
     # Now and then one passes as the prediction widens, but no run of them is ever taken for motion.
     assert scattered.count(Outcome.REJECTED_GATE) >= 0.7 * len(scattered)
