@@ -180,20 +180,25 @@ class PlaneRenderer:
         K = self.calibration.camera_matrix
         w, h = self.calibration.image_size
         image = self._background_frame()
-        drawn = [(plane, box) for plane in planes if (box := _footprint(plane, T_CO, K, (w, h))) is not None]
+        drawn = []
+        for plane in planes:
+            T_CP = T_CO.compose(plane.T_OP)
+            box = _footprint(plane, T_CP, K, (w, h))
+            if box is not None:
+                drawn.append((plane, T_CP, box))
         if not drawn:
             return image
         r = self._blur_radius_px
-        x0 = min(box[0] for _, box in drawn)
-        y0 = min(box[1] for _, box in drawn)
-        x1 = max(box[2] for _, box in drawn)
-        y1 = max(box[3] for _, box in drawn)
+        x0 = min(box[0] for _, _, box in drawn)
+        y0 = min(box[1] for _, _, box in drawn)
+        x1 = max(box[2] for _, _, box in drawn)
+        y1 = max(box[3] for _, _, box in drawn)
         # The blur spreads the planes r px beyond their box; its values there need the scene r px further.
         ox0, oy0, ox1, oy1 = max(x0 - r, 0), max(y0 - r, 0), min(x1 + r, w), min(y1 + r, h)
         ix0, iy0, ix1, iy1 = max(x0 - 2 * r, 0), max(y0 - 2 * r, 0), min(x1 + 2 * r, w), min(y1 + 2 * r, h)
         reflectance = self._background[iy0:iy1, ix0:ix1].copy()
-        for plane, box in drawn:
-            _draw_plane(reflectance, (ix0, iy0), plane, box, T_CO, K, self.settings)
+        for plane, T_CP, box in drawn:
+            _draw_plane(reflectance, (ix0, iy0), plane, box, T_CP, K, self.settings)
         region = self._expose(reflectance, self._illumination[iy0:iy1, ix0:ix1])
         region = region[oy0 - iy0 : oy1 - iy0, ox0 - ix0 : ox1 - ix0]
         image[oy0:oy1, ox0:ox1] = self._quantise(region)
@@ -229,9 +234,10 @@ class PlaneRenderer:
         w, h = self.calibration.image_size
         reflectance = self._background.copy()
         for plane in planes:
-            box = _footprint(plane, T_CO, K, (w, h))
+            T_CP = T_CO.compose(plane.T_OP)
+            box = _footprint(plane, T_CP, K, (w, h))
             if box is not None:
-                _draw_plane(reflectance, (0, 0), plane, box, T_CO, K, self.settings)
+                _draw_plane(reflectance, (0, 0), plane, box, T_CP, K, self.settings)
         if self._distortion_maps is not None:
             reflectance = np.asarray(
                 cv2.remap(
@@ -268,10 +274,9 @@ def _background(size: tuple[int, int], s: RenderSettings, rng: np.random.Generat
 
 
 def _footprint(
-    plane: TexturedPlane, T_CO: Pose, K: FloatArray, size: tuple[int, int]
+    plane: TexturedPlane, T_CP: Pose, K: FloatArray, size: tuple[int, int]
 ) -> tuple[int, int, int, int] | None:
-    """Return the pixel box (x0, y0, x1, y1), end exclusive, a plane covers in the image; None if unseen."""
-    T_CP = T_CO.compose(plane.T_OP)
+    """Return the pixel box (x0, y0, x1, y1), end exclusive, of a plane at T_CP; None if it is unseen."""
     normal_c = T_CP.R @ plane.face_normal_p
     if float(normal_c @ T_CP.t_m) >= 0.0:
         return None  # seen from behind (or edge-on)
@@ -294,12 +299,11 @@ def _draw_plane(
     origin_px: tuple[int, int],
     plane: TexturedPlane,
     box: tuple[int, int, int, int],
-    T_CO: Pose,
+    T_CP: Pose,
     K: FloatArray,
     s: RenderSettings,
 ) -> None:
     """Composite one plane into a reflectance image whose pixel (0, 0) is image pixel ``origin_px``."""
-    T_CP = T_CO.compose(plane.T_OP)
     x0, y0, x1, y1 = box
     # Finer for small planes (their edges matter most; the cost stays ~65 kpx): edge positions come out
     # within ~0.03 px / (S / 4) for axis-aligned edges, the worst case.
