@@ -42,3 +42,27 @@ def test_that_noise_is_fresh_over_the_marker_and_no_two_frames_in_a_row_are_iden
     away = SyntheticCamera.from_config(external_config(noise=2.0)).render_image
     empty = [away(np.array([50.0, 50.0, 1.0]), q) for _ in range(5)]
     assert all(np.any(a != b) for a, b in itertools.pairwise(empty))
+
+
+def test_that_the_camera_process_draws_the_vehicle_where_it_is_at_capture_or_draws_nothing() -> None:
+    # After a 0.3 s freeze of the simulator the last truth is 0.3 s old: a frame drawn from it but stamped
+    # now puts the vehicle 0.12 m behind at 0.4 m/s, and the daemon's filter then flies on a wrong fix.
+    from companion.link.telemetry import GroundTruth
+    from companion.sim.camera_sim import MAX_TRUTH_AGE_S, pose_at_capture
+
+    truth = GroundTruth(
+        t_s=10.0,
+        position_m=np.array([2.0, 1.0, 1.0]),
+        velocity_m_s=np.array([0.0, 0.4, 0.0]),
+        attitude_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+        body_rates_rad_s=np.zeros(3),
+        latitude_deg=0.0,
+        longitude_deg=0.0,
+        altitude_m=0.0,
+    )
+    pose = pose_at_capture(truth, 10.02)
+    assert pose is not None
+    np.testing.assert_allclose(pose[0], [2.0, 1.008, 1.0])
+    assert pose_at_capture(truth, 10.0 + MAX_TRUTH_AGE_S + 1e-3) is None
+    assert pose_at_capture(truth, 10.3) is None
+    assert pose_at_capture(None, 10.0) is None

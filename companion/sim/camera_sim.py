@@ -31,8 +31,20 @@ from companion.log import get_logger
 from companion.sim.camera import SyntheticCamera
 from companion.vision.ipc import encode_frame
 
-#: The truth used for a frame may be at most this old, s (older: no frame; the vehicle is not streaming).
-MAX_TRUTH_AGE_S = 0.5
+#: The truth used for a frame may be at most this old, s; it is extrapolated by its velocity to the capture
+#: time. Older: no frame. The vehicle's truth comes at ~100 Hz; when it stops (the simulator stalled, the
+#: vehicle stopped streaming), the scene at the capture time is not known, and a frame drawn from the last
+#: truth but stamped now would put the vehicle where it was (0.1 m behind after a 0.3 s stall at 0.4 m/s).
+MAX_TRUTH_AGE_S = 0.05
+
+
+def pose_at_capture(truth: GroundTruth | None, capture_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return the vehicle's (position ENU m, attitude wxyz) at the capture time: the truth extrapolated by
+    its velocity; None when the truth is older than MAX_TRUTH_AGE_S (the scene is not known: no frame)."""
+    if truth is None or capture_s - truth.t_s > MAX_TRUTH_AGE_S:
+        return None
+    dt = max(capture_s - truth.t_s, 0.0)
+    return truth.position_m + truth.velocity_m_s * dt, truth.attitude_wxyz
 
 
 @dataclass
@@ -140,11 +152,6 @@ class CameraSim:
             self._forward_sock.sendto(data, self._forward)
             self.stats.truth_forwarded += 1
 
-    def _pose_at(self, truth: GroundTruth, now_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Return the truth extrapolated to ``now_s`` (position by its velocity; SIH sends ~100 Hz)."""
-        dt = min(max(now_s - truth.t_s, 0.0), 0.1)
-        return truth.position_m + truth.velocity_m_s * dt, truth.attitude_wxyz
-
     def render_loop(self) -> None:
         """Render and send frames at ``fps`` until stopped (run in a thread)."""
         period = 1.0 / self.fps
@@ -156,12 +163,12 @@ class CameraSim:
                 self._stop.wait(next_s - now)
                 continue
             next_s = max(next_s + period, now - period)  # after a stall: no burst of catch-up frames
-            truth = self.receiver.truth.peek()
             t_capture_ns = time.monotonic_ns()
-            if truth is None or t_capture_ns * 1e-9 - truth.t_s > MAX_TRUTH_AGE_S:
+            pose = pose_at_capture(self.receiver.truth.peek(), t_capture_ns * 1e-9)
+            if pose is None:
                 self.stats.frames_skipped_no_truth += 1
                 continue
-            position, q = self._pose_at(truth, t_capture_ns * 1e-9)
+            position, q = pose
             image = self.camera.render_image(position, q)
             self.stats.frames_rendered += 1
             u, v = self.camera.marker_centres_px(position, q)[0]
