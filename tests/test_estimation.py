@@ -588,11 +588,15 @@ def _hovering_filter(position_reset_after: int) -> ExtendedKalmanFilter:
 
 
 def _fly_fixes(
-    f: ExtendedKalmanFilter, fix_at: Callable[[float], np.ndarray], first_tick: int = 51, ticks: int = 100
+    f: ExtendedKalmanFilter,
+    fix_at: Callable[[float], np.ndarray],
+    first_tick: int = 51,
+    ticks: int = 100,
+    fix_sigma_m: float = 0.01,
 ) -> list[Outcome]:
     """Return the outcomes of ``ticks`` hover-filter ticks of 10 ms from tick ``first_tick`` (t = 0.51 s):
-    attitude at 50 Hz, and at 20 Hz a fix ``fix_at(t_fix)`` (1 cm covariance) captured 50 ms before it
-    arrives."""
+    attitude at 50 Hz, and at 20 Hz a fix ``fix_at(t_fix)`` (covariance fix_sigma_m^2 per axis) captured
+    50 ms before it arrives."""
     outcomes = []
     for k in range(first_tick, first_tick + ticks):
         t = k * 0.01
@@ -601,7 +605,7 @@ def _fly_fixes(
             f.update_attitude(t, np.zeros(3), np.zeros(3), R_ATT)
         if k % 5 == 0:
             t_fix = t - 0.05
-            outcomes.append(f.update_position(t_fix, fix_at(t_fix), np.eye(3) * 1e-4))
+            outcomes.append(f.update_position(t_fix, fix_at(t_fix), np.eye(3) * fix_sigma_m**2))
     return outcomes
 
 
@@ -626,6 +630,26 @@ def test_that_fixes_that_agree_on_motion_the_model_missed_re_lock_position_and_v
     assert relocked[-5:] == [Outcome.ACCEPTED] * 5 and h.position_resets == 1
     assert abs(x[0] - 1.0) < 0.03 and abs(x[3] - 1.0) < 0.1  # position and velocity found
     assert h.consecutive_position_rejections == 0
+
+
+def test_that_fixes_of_an_acceleration_the_model_missed_re_lock_onto_a_curve_where_no_line_fits() -> None:
+    # A stall of the autopilot's link: PX4 flew a tilt it held (3 m/s^2) while the model says hover. Fixes
+    # of 2 mm at 20 Hz bend ~1.5 cm off any line through five of them: a line-only re-lock came late or never
+    # (13-22 refusals in a row for seeds 0-5), past the executive's limit of 10, and it landed a vehicle the
+    # camera saw well (a real-time flight with three 0.3 s freezes of the simulated vehicle).
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        f = _hovering_filter(5)
+
+        def curve(t_fix: float, rng: np.random.Generator = rng) -> np.ndarray:
+            return np.array([1.5 * max(t_fix - 0.5, 0.0) ** 2, 0.0, 1.0]) + 0.002 * rng.standard_normal(3)
+
+        outcomes = _fly_fixes(f, curve, ticks=120, fix_sigma_m=0.002)
+        runs = "".join("r" if o is Outcome.REJECTED_GATE else "." for o in outcomes).split(".")
+        assert f.health().position_resets >= 1 and max(len(r) for r in runs) < 10, (seed, outcomes)
+        # Still accelerating, unmodelled: it re-locks again now and then, and stays within a fix period's
+        # travel (3.6 m/s x 50 ms) of the vehicle.
+        assert abs(f.x[0] - 1.5 * (1.7 - 0.5) ** 2) < 0.2
 
 
 def test_that_a_steady_decoy_that_agrees_with_itself_never_re_locks_the_position() -> None:

@@ -20,8 +20,9 @@ paper is silent about:
   filter out: after ``attitude_reset_after`` refusals in a row the next sample is fused ungated with the
   attitude covariance opened. Camera fixes re-lock the position only on evidence: after
   ``position_reset_after`` refusals in a row that agree with each other (a constant-velocity line through
-  them fits within the same gate), the prediction is what is wrong — the position and velocity restart from
-  that line with their covariance opened. A lone decoy, or fixes that scatter, stay refused.
+  them fits within the same gate, or else a constant-acceleration curve: a setpoint PX4 held through a
+  stall), the prediction is what is wrong — the position and velocity restart from that line with their
+  covariance opened. A lone decoy, or fixes that scatter, stay refused.
 * **Zero-velocity updates.** ``update_velocity`` fuses a velocity measurement (e.g. zero while the
   autopilot says the vehicle is on the ground), gated like the rest.
 * **Refusals.** Non-finite inputs, measurements or covariances are refused and counted, never propagated.
@@ -590,8 +591,9 @@ class ExtendedKalmanFilter:
         return Outcome.REJECTED_GATE
 
     def _relock_line(self, meas: _Measurement) -> tuple[FloatArray, FloatArray, FloatArray] | None:
-        """Return the constant-velocity line through the refused fixes and ``meas`` at meas.t_s (position,
-        velocity, their 6x6 covariance), or None unless enough of them agree with it (the same gate).
+        """Return the constant-velocity line (or, if none fits, the constant-acceleration curve) through the
+        refused fixes and ``meas`` at meas.t_s (position, velocity, their 6x6 covariance), or None unless
+        enough of them agree with it (the same gate).
 
         Weighted least squares of p(t) = a + b (t - t_meas) over the last ``position_reset_after`` fixes;
         they agree when the residuals' chi-square passes the gate's tail probability for 3N - 6 dof. The line
@@ -604,14 +606,29 @@ class ExtendedKalmanFilter:
         if n_needed < 3 or len(refused) < n_needed - 1:
             return None
         fixes = [*list(refused)[-(n_needed - 1) :], (meas.t_s, meas.z, meas.R)]
-        t_ref = meas.t_s
-        A = np.zeros((6, 6))
-        rhs = np.zeros(6)
+        # A line first; if the fixes bend away from any line (the vehicle accelerated, e.g. flying a setpoint
+        # PX4 held through a stall), a parabola: p(t) = a + b dt + c dt^2 / 2.
+        for terms in (2, 3) if len(fixes) >= 4 else (2,):
+            fit = self._relock_fit(fixes, meas.t_s, terms)
+            if fit is not None:
+                return fit
+        return None
+
+    def _relock_fit(
+        self, fixes: list[tuple[float, FloatArray, FloatArray]], t_ref: float, terms: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Return (position, velocity, 6x6 covariance) at t_ref of the weighted least-squares polynomial in
+        time with ``terms`` vector coefficients through ``fixes``, or None unless the fixes agree with it and
+        it continues from the last accepted fix (see :meth:`_relock_line`)."""
+        n_par = 3 * terms
+        A = np.zeros((n_par, n_par))
+        rhs = np.zeros(n_par)
         blocks = []
+        eye = np.eye(3)
         for t, z, R in fixes:
             W = np.linalg.inv(R)
             dt = t - t_ref
-            J = np.hstack((np.eye(3), dt * np.eye(3)))  # (3, 6): p(t) = a + dt b
+            J = np.hstack([eye, dt * eye, 0.5 * dt * dt * eye][:terms])  # (3, 3 terms)
             A += J.T @ W @ J
             rhs += J.T @ W @ z
             blocks.append((J, W, z))
@@ -621,7 +638,7 @@ class ExtendedKalmanFilter:
             return None
         theta: FloatArray = cov @ rhs
         chi2 = sum(float((z - J @ theta) @ W @ (z - J @ theta)) for J, W, z in blocks)
-        if not chi2 <= gate_threshold(self.settings.gate_sigma, 3 * len(fixes) - 6):
+        if not chi2 <= gate_threshold(self.settings.gate_sigma, 3 * len(fixes) - n_par):
             return None
         pos_floor, vel_floor = self.settings.position_reset_sigma
         if self._last_accepted_fix is not None:
@@ -630,21 +647,23 @@ class ExtendedKalmanFilter:
             # come soon. After a gap (a dropout) the vehicle may have gone anywhere the gap allowed.
             if self._refusals_began_s - t_acc < RELOCK_MAX_GAP_S and t_ref - t_acc > RELOCK_MAX_GAP_S:
                 return None
-            J = np.hstack((np.eye(3), (t_acc - t_ref) * np.eye(3)))
+            dt_acc = t_acc - t_ref
+            J = np.hstack([eye, dt_acc * eye, 0.5 * dt_acc * dt_acc * eye][:terms])
             gap = z_acc - J @ theta
             # The vehicle may have accelerated since (a take-off, a gust): the constant-velocity line may
             # miss the last good fix by half that acceleration times the gap squared.
-            bend = 0.5 * RELOCK_ACCELERATION_M_S2 * (t_ref - t_acc) ** 2
-            S = J @ cov @ J.T + R_acc + np.eye(3) * (pos_floor**2 + bend**2)
+            bend = 0.5 * RELOCK_ACCELERATION_M_S2 * (t_ref - t_acc) ** 2 if terms == 2 else 0.0
+            S = J @ cov @ J.T + R_acc + eye * (pos_floor**2 + bend**2)
             try:
                 jump = float(gap @ np.linalg.solve(S, gap))
             except np.linalg.LinAlgError:
                 return None
             if not jump <= gate_threshold(self.settings.gate_sigma, 3):
                 return None
+        cov = cov[:6, :6].copy()
         cov[:3, :3] += np.eye(3) * pos_floor**2
         cov[3:, 3:] += np.eye(3) * vel_floor**2
-        return theta[:3], theta[3:], cov
+        return theta[:3], theta[3:6], cov
 
     def _apply(self, meas: _Measurement) -> tuple[bool, float]:
         """Gate and fuse ``meas`` into x, P (the filter is at meas.t_s); return (accepted, NIS)."""
