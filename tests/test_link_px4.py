@@ -209,6 +209,24 @@ def test_that_the_remote_clock_follows_the_fastest_sample_and_resets_on_reboot()
     assert clock.to_local(1.0, 200.0) == pytest.approx(200.0) and clock.resets == 1
 
 
+def test_that_the_remote_clock_follows_a_vehicle_clock_that_slows_down_within_its_window() -> None:
+    # PX4 SITL's clock is SIH's lockstep clock: under CPU load it ran ~10 % slow for seconds. Every message
+    # still arrives 1-6 ms after it was stamped; the mapped stamps must say so, not drift 0.1 s per second
+    # behind (a minimum held for 5 s reached 0.5 s: "autopilot attitude stale" landings on real PX4).
+    rng = np.random.default_rng(2)
+    clock = RemoteClock()
+    worst_s = 0.0
+    remote = 100.0
+    for k in range(2000):  # 20 s of 100 Hz ATTITUDE; from 5 s on the vehicle's clock runs at 0.9
+        arrival = 0.01 * k
+        remote += 0.01 * (0.9 if arrival > 5.0 else 1.0)
+        delay = 0.001 + 0.005 * rng.random()
+        age = arrival + delay - clock.to_local(remote, arrival + delay)
+        if arrival > 1.0:
+            worst_s = max(worst_s, age)
+    assert worst_s < 0.06, worst_s
+
+
 @pytest.mark.parametrize(
     ("text", "kind", "where"),
     [

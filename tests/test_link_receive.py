@@ -61,3 +61,31 @@ async def test_that_after_a_stall_the_first_turn_of_the_loop_delivers_the_newest
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
+
+
+def test_that_a_stall_of_our_own_is_not_taken_for_a_lost_link_before_the_queued_heartbeats_are_read() -> None:
+    # A 2.4 s host freeze 0.9 s after PX4's last 1 Hz heartbeat: 3.3 s > link_timeout_s (3 s) when the
+    # housekeeping woke, with the heartbeats of the freeze still unread in the socket (a sih-quad flight
+    # landed on "link lost: PX4's own failsafe acts").
+    from companion.link.telemetry import STALL_GRACE_S, HeartbeatState
+
+    hb = HeartbeatState()
+    beat = dialect.MAVLink_heartbeat_message(2, 12, 1, 0x040000, 3, 3)
+    hb.on_heartbeat(beat, 0.0)
+    for k in range(1, 46):  # housekeeping every 20 ms
+        assert not hb.check_timeout(0.02 * k, 3.0)
+    assert not hb.check_timeout(3.3, 3.0)  # the first wake after the freeze
+    hb.on_heartbeat(beat, 3.31)  # read from the backlog right after
+    assert not hb.check_timeout(3.32, 3.0) and hb.connected
+    # A link that is really gone is still declared lost, once the grace has passed.
+    t = 3.32
+    while t < 3.31 + 3.0 + STALL_GRACE_S:
+        t += 0.02
+        if hb.check_timeout(t, 3.0):
+            break
+    assert not hb.connected and 6.3 < t < 6.4
+    # And without a stall, exactly at the timeout.
+    hb2 = HeartbeatState()
+    hb2.on_heartbeat(beat, 0.0)
+    lost_at = next(0.02 * k for k in range(1, 400) if hb2.check_timeout(0.02 * k, 3.0))
+    assert 3.0 < lost_at <= 3.02 + 1e-9

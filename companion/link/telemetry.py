@@ -8,6 +8,7 @@ moment the sample was *valid*: the vehicle's ``time_boot_ms``/``time_usec`` mapp
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -104,18 +105,21 @@ class GeodeticOrigin:
 class RemoteClock:
     """Maps the vehicle's boot clock onto the daemon's clock.
 
-    The offset ``local - remote`` is tracked as the smallest value seen in a sliding window (the sample
-    that travelled fastest), so transport jitter does not move timestamps and slow drift is followed. A
-    jump back of the remote clock (a reboot) resets it.
+    The offset ``local - remote`` is the smallest value seen over the last ``window_s`` (the sample that
+    travelled fastest: transport jitter does not move timestamps), a sliding minimum, so drift is followed
+    in both directions within one window. PX4 SITL's clock is SIH's lockstep clock: under CPU load it runs
+    ~10 % slower for seconds, the offset then grows ~0.1 s per s, and a minimum held for 5 s dated fresh
+    ATTITUDE messages up to 0.5 s old (the "autopilot attitude stale" landings on real PX4). A jump back of
+    the remote clock (a reboot) resets it.
     """
 
-    def __init__(self, window_s: float = 5.0, max_jump_s: float = 1.0) -> None:
+    def __init__(self, window_s: float = 0.5, max_jump_s: float = 1.0) -> None:
         self.window_s = window_s
         #: A sample that would pull the offset down by more than this is an outlier (a stamp far in the
         #: future: a corrupted frame that passed the CRC); it is mapped with the current offset, not adopted.
         self.max_jump_s = max_jump_s
-        self._offset_s: float | None = None
-        self._offset_at_s = -math.inf
+        #: (arrival, offset) with increasing offsets: the front is the window's minimum.
+        self._window: deque[tuple[float, float]] = deque()
         self._last_remote_s = -math.inf
         self.resets = 0
         self.outliers = 0
@@ -129,27 +133,26 @@ class RemoteClock:
         if not math.isfinite(remote_s):
             self.outliers += 1
             return math.nan
+        window = self._window
         if remote_s < self._last_remote_s - 1.0:
-            self._offset_s = None
+            window.clear()
             self.resets += 1
         offset = arrival_s - remote_s
-        if self._offset_s is not None and offset < self._offset_s - self.max_jump_s:
+        if window and offset < window[0][1] - self.max_jump_s:
             self.outliers += 1
-            return remote_s + self._offset_s
+            return remote_s + window[0][1]
         self._last_remote_s = remote_s
-        if (
-            self._offset_s is None
-            or offset <= self._offset_s
-            or arrival_s - self._offset_at_s > self.window_s
-        ):
-            self._offset_s = offset
-            self._offset_at_s = arrival_s
-        return remote_s + self._offset_s
+        while window and window[-1][1] >= offset:
+            window.pop()
+        window.append((arrival_s, offset))
+        while window[0][0] < arrival_s - self.window_s:
+            window.popleft()
+        return remote_s + window[0][1]
 
     @property
     def offset_s(self) -> float | None:
         """Return the current offset local - remote, s (None before the first sample)."""
-        return self._offset_s
+        return self._window[0][1] if self._window else None
 
 
 # --- conversions ----------------------------------------------------------------------------------------
@@ -251,6 +254,13 @@ def ground_truth_from_hil(msg: MavlinkMessage, t_s: float, origin: GeodeticOrigi
     )
 
 
+#: A gap this long between two link-loss checks means our own process stalled (a host freeze), s.
+CHECK_STALL_S = 0.25
+#: After such a stall the heartbeats it kept us from reading are still queued: no loss is declared for this
+#: long, so that the receive path drains the socket first (a 2.4 s freeze ended a flight on "link lost"), s.
+STALL_GRACE_S = 0.5
+
+
 @dataclass
 class HeartbeatState:
     """What the last autopilot HEARTBEAT said (mutable tracking state inside the link)."""
@@ -265,6 +275,8 @@ class HeartbeatState:
     link_losses: int = 0
     connected: bool = False
     extra: dict[str, int] = field(default_factory=dict)
+    last_check_s: float = -math.inf
+    grace_until_s: float = -math.inf
 
     def on_heartbeat(self, msg: MavlinkMessage, now_s: float) -> None:
         """Update from an autopilot HEARTBEAT received at now_s."""
@@ -277,8 +289,14 @@ class HeartbeatState:
         self.connected = True
 
     def check_timeout(self, now_s: float, timeout_s: float) -> bool:
-        """Mark the link lost if no heartbeat for ``timeout_s``; return True when it was just lost."""
-        if self.connected and now_s - self.last_heartbeat_s > timeout_s:
+        """Mark the link lost if no heartbeat for ``timeout_s``; return True when it was just lost.
+
+        Called every few tens of ms; right after a stall of our own (CHECK_STALL_S between two calls) the
+        loss is judged only STALL_GRACE_S later: what arrived meanwhile is read first."""
+        if now_s - self.last_check_s > CHECK_STALL_S:
+            self.grace_until_s = now_s + STALL_GRACE_S
+        self.last_check_s = now_s
+        if self.connected and now_s >= self.grace_until_s and now_s - self.last_heartbeat_s > timeout_s:
             self.connected = False
             self.link_losses += 1
             return True
