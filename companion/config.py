@@ -262,6 +262,10 @@ class SigningConfig(Section, frozen=True):
 
     key_file: str = ""
     link_id: Annotated[int, msgspec.Meta(ge=0, le=255)] = 0
+    #: true: the autopilot's unsigned messages are refused (said at start, with what to do); false: they are
+    #: accepted while ours are signed. PX4 v1.16's mavlink module does not sign: with it, use false only on
+    #: a wired link, or put a MAVLink router that signs beside PX4.
+    require: bool = True
 
 
 class VisionForwardConfig(Section, frozen=True):

@@ -195,6 +195,7 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
   signing:                    # MAVLink 2 message signing: sign outgoing, refuse unsigned incoming
     key_file: ""              # file holding the 32-byte key (raw or 64 hex chars), mode 600; empty: signing off
     link_id: 0                # signing link id (0-255)
+    require: true             # refuse the autopilot's unsigned messages; false: accept them (PX4 v1.16 does not sign)
   vision:                     # forward camera fixes so PX4's own failsafes have a position (set EKF2_EV_CTRL)
     enabled: false
     message: vision_position_estimate   # vision_position_estimate | odometry (NED, time in us of the daemon clock)

@@ -17,6 +17,7 @@ from link_helpers import free_udp_port, link_config, vehicle_sim
 
 from companion.config import load_config
 from companion.control.command import AttitudeThrustCommand
+from companion.errors import LinkError
 from companion.link import CommandResult, create_link, px4, running
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.mavlink_link import MavlinkLink
@@ -205,6 +206,31 @@ async def test_that_with_signing_on_unsigned_setpoints_are_refused_and_signed_on
             await stream(signed, 1.2, 0.3)
             assert await signed.request_offboard() is CommandResult.ACCEPTED
         assert sim.snapshot().setpoints_received >= 100
+
+
+@pytest.mark.asyncio
+async def test_that_signing_against_an_autopilot_that_does_not_sign_says_so_and_refuses_or_goes_on(
+    tmp_path: Path,
+) -> None:
+    # PX4 v1.16 has no MAVLink signing: a daemon with a key must neither hang silently nor fly unprotected
+    # without saying so. The embedded vehicle without a key stands in for it.
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    with vehicle_sim() as (_sim, port):
+        strict = MavlinkLink(link_config(port, f"signing.key_file={key_file}"))
+        async with running(strict):
+            with pytest.raises(LinkError, match=r"unsigned messages refused \(link.signing.require: true\)"):
+                await strict.wait_connected(1.5)
+        assert strict.codec.counters.unsigned_rejected > 0 and strict.codec.counters.unsigned_accepted == 0
+        trusting = MavlinkLink(link_config(port, f"signing.key_file={key_file}", "signing.require=false"))
+        async with running(trusting):
+            await trusting.wait_connected(5.0)
+            await wait_standby(trusting)
+            assert await trusting.arm() is CommandResult.ACCEPTED  # ours are signed; it reads them anyway
+        assert (
+            trusting.codec.counters.unsigned_accepted > 0 and trusting.codec.counters.unsigned_rejected == 0
+        )
 
 
 @pytest.mark.asyncio

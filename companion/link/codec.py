@@ -57,6 +57,8 @@ class ParseCounters:
     unknown_id: int = 0
     malformed: int = 0
     unsigned_rejected: int = 0
+    #: Unsigned messages let through while signing (``require_signed`` false, or ``accept_unsigned``).
+    unsigned_accepted: int = 0
     bad_signature: int = 0
     #: Well-framed messages of ids nobody reads (MavlinkCodec's ``wanted``), skipped without decoding.
     skipped: int = 0
@@ -75,6 +77,7 @@ class ParseCounters:
             "unknown_id": self.unknown_id,
             "malformed": self.malformed,
             "unsigned_rejected": self.unsigned_rejected,
+            "unsigned_accepted": self.unsigned_accepted,
             "bad_signature": self.bad_signature,
             "skipped": self.skipped,
             "superseded": self.superseded,
@@ -132,6 +135,7 @@ class MavlinkCodec:
         signing_key: bytes | None = None,
         link_id: int = 0,
         accept_unsigned: frozenset[int] = frozenset(),
+        require_signed: bool = True,
         wanted: frozenset[int] | None = None,
     ) -> None:
         #: Message ids to decode (None: all); others are skipped unparsed and counted (``skipped``): decoding
@@ -151,8 +155,17 @@ class MavlinkCodec:
             s.link_id = link_id
             s.timestamp = signing_timestamp_now()
             s.sign_outgoing = True
-            # Unsigned frames are refused unless their id is listed (the spec allows e.g. RADIO_STATUS).
-            s.allow_unsigned_callback = lambda _mav, msg_id: msg_id in accept_unsigned
+            # Unsigned frames are refused unless their id is listed (the spec allows e.g. RADIO_STATUS) or
+            # the link does not require signing (an autopilot that cannot sign, on a link trusted anyway).
+            counters = self.counters
+
+            def allow_unsigned(_mav: object, msg_id: int) -> bool:
+                if require_signed and msg_id not in accept_unsigned:
+                    return False
+                counters.unsigned_accepted += 1
+                return True
+
+            s.allow_unsigned_callback = allow_unsigned
 
     @property
     def system_id(self) -> int:

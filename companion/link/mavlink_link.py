@@ -105,6 +105,7 @@ class MavlinkLink:
             config.component_id,
             signing_key=key,
             link_id=config.signing.link_id,
+            require_signed=config.signing.require,
             wanted=frozenset(getattr(dialect, f"MAVLINK_MSG_ID_{name}") for name in _READ_MESSAGES),
         )
         self.attitude: LatestMailbox[AttitudeSample] = LatestMailbox("attitude")
@@ -136,6 +137,7 @@ class MavlinkLink:
         #: Thread CPU time spent in the receive path (bytes -> mailboxes), s.
         self.receive_cpu_s = 0.0
         self.stream_results: dict[int, CommandResult] = {}
+        self._unsigned_said = False
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
@@ -169,8 +171,14 @@ class MavlinkLink:
         try:
             await asyncio.wait_for(self._connected_event.wait(), timeout_s)
         except TimeoutError:
+            refused = self.codec.counters.unsigned_rejected
+            why = (
+                f"; {refused} unsigned messages refused (link.signing.require: true). {UNSIGNED_HINT}"
+                if refused
+                else ""
+            )
             raise LinkError(
-                f"connection {self.config.connection}: no autopilot heartbeat within {timeout_s:.1f} s"
+                f"connection {self.config.connection}: no autopilot heartbeat within {timeout_s:.1f} s{why}"
             ) from None
         if self._error is not None:
             raise LinkError(f"connection {self.config.connection}: {self._error}") from self._error
@@ -278,6 +286,8 @@ class MavlinkLink:
     # --- background ---------------------------------------------------------------------------------------
 
     def _housekeeping(self, now: float) -> None:
+        if self.codec.signing and not self._unsigned_said:
+            self._say_unsigned()
         if self._hb.check_timeout(now, self.config.link_timeout_s):
             self._log.warning("autopilot link lost", timeout_s=self.config.link_timeout_s)
             self.status.put(self._hb.snapshot(now))
@@ -300,6 +310,23 @@ class MavlinkLink:
             )
             self.watchdog_lands += 1
             self._start_command(px4.land_command())
+
+    def _say_unsigned(self) -> None:
+        """Say once, clearly, that the autopilot sends unsigned messages and what the link does with them."""
+        c = self.codec.counters
+        if c.unsigned_rejected and self.config.signing.require:
+            self._unsigned_said = True
+            self._log.error(
+                "the autopilot's messages are unsigned: refused (link.signing.require: true)",
+                refused=c.unsigned_rejected,
+                hint=UNSIGNED_HINT,
+            )
+        elif c.unsigned_accepted and not self.config.signing.require:
+            self._unsigned_said = True
+            self._log.warning(
+                "the autopilot's messages are unsigned: accepted (link.signing.require: false), ours signed",
+                hint=UNSIGNED_HINT,
+            )
 
     def _request_streams(self) -> None:
         """Queue the stream-rate requests of a (re)connection: the ones we read at our rates, the ones we
@@ -437,6 +464,13 @@ class MavlinkLink:
         if isinstance(self._transport, FaultyTransport):
             out.update(self._transport.stats())
         return out
+
+
+#: What to do about an autopilot that does not sign (said with the refusal).
+UNSIGNED_HINT = (
+    "PX4 v1.16 does not sign its MAVLink (its mavlink module has no SETUP_SIGNING): on a wired link set "
+    "link.signing.require: false, or sign between a MAVLink router beside PX4 and this daemon"
+)
 
 
 def stream_requests(config: LinkConfig) -> list[tuple[int, float]]:
