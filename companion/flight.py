@@ -169,6 +169,8 @@ class FlightCore:
         self._telemetry_at_s = math.inf
         self._last_tick_s = math.inf
         self._telemetry_grace_until_s = -math.inf
+        #: How long the loop's last stall lasted, s (not counted in the camera's age during the grace).
+        self._stall_s = 0.0
         self._sigma_high_since: float | None = None
         self._was_landed = True
         self._airborne = False
@@ -187,9 +189,11 @@ class FlightCore:
         health = self.ekf.health() if self.ekf is not None else None
         self._track_ground(t, ap, state, notes)
         if t - self._last_tick_s > LOOP_STALL_S:
-            # The loop itself stalled (the host froze, seen for 1.6 s): telemetry had no chance to arrive
-            # and is judged again once it has had max_attitude_age_s to.
+            # The loop itself stalled (the host froze, seen for 1.6-3.6 s): telemetry and frames had no
+            # chance to arrive and are judged again once they have had max_attitude_age_s to; until then
+            # the camera's age does not count the stall (a 3.6 s freeze ended a flight on "no camera fix").
             self._telemetry_grace_until_s = t + self.params.max_attitude_age_s
+            self._stall_s = t - self._last_tick_s
         self._last_tick_s = t
         link_ok = ap.link_ok and not self._autopilot_silent(t)
         problem = self._estimator_problem(health) if link_ok else ""
@@ -201,7 +205,7 @@ class FlightCore:
             landed=ap.landed,
             estimator_ok=not problem,
             estimator_problem=problem,
-            fix_age_s=health.last_fix_age_s if health is not None else math.inf,
+            fix_age_s=self._fix_age(t, health),
             position_m=None if state is None else state.position_m,
             yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
             cpu_problem=inp.cpu_problem,
@@ -316,6 +320,15 @@ class FlightCore:
         tilt = max(math.cos(float(e[0])) * math.cos(float(e[1])), 0.2)
         return np.array([model.mass_kg * model.gravity_m_s2 / tilt, float(e[0]), float(e[1]), float(e[2])])
 
+    def _fix_age(self, t: float, health: EstimatorHealth | None) -> float:
+        """Return the camera's age as the failsafes judge it, s: right after a stall of our own loop, less
+        the stall (the frames it kept us from reading are in the socket; the next tick reads them)."""
+        if health is None:
+            return math.inf
+        if t < self._telemetry_grace_until_s:
+            return max(health.last_fix_age_s - self._stall_s, 0.0)
+        return health.last_fix_age_s
+
     def _estimator_problem(self, health: EstimatorHealth | None) -> str:
         """Return why the estimate is unfit to fly on ("" when it is fit: finite, tight enough, fixes not
         all refused).
@@ -337,8 +350,8 @@ class FlightCore:
                 return f"position sigma {health.position_sigma_m:.3f} m > {p.max_position_sigma_m:g}"
         else:
             self._sigma_high_since = None
-        if not fresh and health.last_fix_age_s > p.executive.max_fix_age_s:
-            return f"no fix for {health.last_fix_age_s:.1f} s"
+        if not fresh and (age := self._fix_age(health.t_s, health)) > p.executive.max_fix_age_s:
+            return f"no fix for {age:.1f} s"
         if health.last_attitude_age_s > p.max_attitude_age_s and health.t_s >= self._telemetry_grace_until_s:
             # A stale input, not a filter failure: say so (the link fell behind, or PX4 stopped streaming).
             return f"autopilot attitude stale ({health.last_attitude_age_s:.2f} s old)"

@@ -217,6 +217,13 @@ def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_
     core._telemetry_grace_until_s = 3.5
     assert problem(replace(fit, t_s=3.0, last_attitude_age_s=1.58)) == ""
     assert problem(replace(fit, t_s=3.5, last_attitude_age_s=2.08)) == "autopilot attitude stale (2.08 s old)"
+    # The camera's age too: a freeze of 3.6 s found the last fix 3.6 s old (over max_fix_age_s, 2.5 s) with
+    # the frames of the freeze still unread; during the grace the stall is not counted, after it it is.
+    core._telemetry_grace_until_s, core._stall_s = 10.5, 3.55
+    assert problem(replace(fit, t_s=10.0, last_fix_age_s=3.6)) == ""
+    assert core._fix_age(10.0, replace(fit, t_s=10.0, last_fix_age_s=3.6)) == pytest.approx(0.05)
+    assert problem(replace(fit, t_s=10.5, last_fix_age_s=4.1)) == "no fix for 4.1 s"
+    assert problem(replace(fit, t_s=10.2, last_fix_age_s=6.25)) == "no fix for 2.7 s"  # a gap before it too
 
 
 def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> None:
