@@ -53,7 +53,6 @@ class GroundStation:
         self.landed_state: int | None = None
         #: Every (monotonic s, mode, armed) PX4 reported, in order.
         self.history: list[tuple[float, str | None, bool]] = []
-        self.acks: list[tuple[int, int]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
@@ -71,8 +70,6 @@ class GroundStation:
                 self.history.append((time.monotonic(), self.mode, self.armed))
             elif name == "EXTENDED_SYS_STATE":
                 self.landed_state = int(msg.landed_state)
-            elif name == "COMMAND_ACK":
-                self.acks.append((int(msg.command), int(msg.result)))
 
     def wait(self, predicate: Any, timeout_s: float, what: str) -> None:
         """Return once ``predicate(self)`` holds; AssertionError with the mode history after ``timeout_s``."""
@@ -239,11 +236,6 @@ class Px4Rig(SimRig):
             args += ["--set", o]
         with self.daemon_log.open("ab") as log:
             self.daemon = subprocess.Popen(args, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-
-    def console(self) -> str:
-        """Return PX4's console output so far."""
-        path = self.run_dir / "px4-console.log"
-        return path.read_text(errors="replace") if path.exists() else ""
 
     def stop(self) -> None:
         if self.daemon is not None and self.daemon.poll() is None:

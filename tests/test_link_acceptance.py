@@ -185,13 +185,19 @@ async def test_that_a_commanded_east_tilt_in_enu_moves_the_ned_vehicle_east() ->
             assert not any("offboard loss" in e for e in sim.snapshot().failsafe_events)
 
 
+def _signing_key(tmp_path: Path) -> Path:
+    """Return a fresh 32-byte signing key file (hex, mode 600, as the daemon requires)."""
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    return key_file
+
+
 @pytest.mark.asyncio
 async def test_that_with_signing_on_unsigned_setpoints_are_refused_and_signed_ones_accepted(
     tmp_path: Path,
 ) -> None:
-    key_file = tmp_path / "mavlink.key"
-    key_file.write_text(os.urandom(32).hex())
-    key_file.chmod(0o600)
+    key_file = _signing_key(tmp_path)
     with vehicle_sim(signing_key_file=str(key_file)) as (sim, port):
         unsigned = MavlinkLink(link_config(port, "command_timeout_s=0.2", "command_retries=1"))
         async with running(unsigned):
@@ -214,9 +220,7 @@ async def test_that_signing_against_an_autopilot_that_does_not_sign_says_so_and_
 ) -> None:
     # PX4 v1.16 has no MAVLink signing: a daemon with a key must neither hang silently nor fly unprotected
     # without saying so. The embedded vehicle without a key stands in for it.
-    key_file = tmp_path / "mavlink.key"
-    key_file.write_text(os.urandom(32).hex())
-    key_file.chmod(0o600)
+    key_file = _signing_key(tmp_path)
     with vehicle_sim() as (_sim, port):
         strict = MavlinkLink(link_config(port, f"signing.key_file={key_file}"))
         async with running(strict):

@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 from daemon_harness import ROOT
 from px4_harness import Px4Rig
-from test_px4_sitl import _fly, _why, px4_build  # noqa: F401  (px4_build: the fixture)
+from test_px4_sitl import _events, _fly, _why, px4_build  # noqa: F401  (px4_build: the fixture)
 
 from companion.flightlog import read_events
 from companion.link import px4 as px4_modes
@@ -146,9 +146,7 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_on_px4_lands(
     window = "camera.faults.windows=[{kind: dropout, start_s: 8.0, duration_s: 8.0}]"
     proc, m = _fly(px4_build, tmp_path, "--set", window)
     assert m.get("completed") is False, _why(proc, tmp_path)
-    events: list[str] = []
-    for flight in (tmp_path / "flights").glob("*"):
-        events += [str(e.get("event")) for e in read_events(flight / "events.jsonl")]
+    events = _events(tmp_path)
     assert any("no camera fix for" in e and "land" in e for e in events), events
     assert any(e == "touchdown" for e in events), events
 

@@ -61,12 +61,17 @@ def _fly(
     return proc, json.loads(out.read_text()) if out.exists() else {}
 
 
-def _why(proc: subprocess.CompletedProcess[str], tmp_path: Path) -> str:
-    """Return what a failed flight said: its summary and the events of its flight log."""
+def _events(tmp_path: Path) -> list[str]:
+    """Return the events of every flight log under ``tmp_path``."""
     events = []
     for flight in (tmp_path / "flights").glob("*"):
         events += [str(e.get("event")) for e in read_events(flight / "events.jsonl")]
-    return proc.stdout[-1500:] + proc.stderr[-1500:] + "\nevents:\n" + "\n".join(events)
+    return events
+
+
+def _why(proc: subprocess.CompletedProcess[str], tmp_path: Path) -> str:
+    """Return what a failed flight said: its summary and the events of its flight log."""
+    return proc.stdout[-1500:] + proc.stderr[-1500:] + "\nevents:\n" + "\n".join(_events(tmp_path))
 
 
 def test_that_the_daemon_flies_route_a_on_px4_sitl_within_the_bounds(
