@@ -8,6 +8,7 @@ import socket
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -183,6 +184,53 @@ def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> N
     assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)
 
 
+def _longest_hold_s(clock: Any, local: Any, vehicle_times: Any, dt_s: float = 0.01) -> float:
+    """Fly ``clock`` through ``vehicle_times`` (one per 10 ms of local time, None: no message); return the
+    longest stretch of local time over which the clock did not advance, s."""
+    longest = held = 0.0
+    last = clock.now()
+    for v in vehicle_times:
+        local.t += dt_s
+        if v is not None:
+            clock.observe(v)
+        now = clock.now()
+        held = held + dt_s if now <= last else 0.0
+        longest = max(longest, held)
+        last = now
+    return longest
+
+
+def test_that_a_vehicle_clock_that_paused_never_stops_the_daemon_clock_later() -> None:
+    # sih-quad flights lost OFFBOARD to 1.5-2.4 s with no tick: vehicle-sim's clock had paused ~20 s before
+    # (a stall it did not catch up), the fit's offset came from the window's least-delayed sample, which
+    # was before the pause, and when that sample left the 20 s window the mapping stepped back by the pause.
+    # Holding "never backwards" then stopped the daemon clock - and the 100 Hz loop - for as long.
+    from companion.daemon.clock import VehicleClock
+
+    class FakeLocal(MonotonicClock):
+        def __init__(self) -> None:
+            super().__init__()
+            self.t = 47000.0
+
+        def now(self) -> float:
+            return self.t
+
+    rng = np.random.default_rng(3)
+    for pauses in ([(20.0, 1.5)], [(20.0, 0.3), (20.4, 0.3), (20.8, 0.3)]):
+        local = FakeLocal()
+        clock = VehicleClock(local=local)
+        times: list[float | None] = []
+        v = 5.0
+        for k in range(6000):  # 60 s at 100 Hz, messages 0-10 ms late
+            el = k * 0.01
+            if any(a <= el < a + d for a, d in pauses):
+                times.append(None)  # the vehicle's clock stands still: nothing is sent
+                continue
+            v += 0.01
+            times.append(v - float(rng.uniform(0.0, 0.01)))
+        assert _longest_hold_s(clock, local, times) <= 0.03, pauses
+
+
 def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not() -> None:
     from dataclasses import replace
 
@@ -312,3 +360,4 @@ def test_that_a_wakeup_runs_an_extra_tick_at_once_and_leaves_the_grid_where_it_w
     # The grid is untouched: 0, 10, 20, 30, 40 ms from its start.
     assert all(abs(d - round(d / 0.01) * 0.01) < 1e-9 for d in grid)
     assert [round(d / 0.01) for d in grid] == [0, 1, 2, 3, 4]
+

@@ -261,34 +261,47 @@ class VehicleTimeModel:
     """Maps the vehicle's clock (e.g. ATTITUDE.time_boot_ms) to the local monotonic clock and back.
 
     ``vehicle = offset + rate * local``. PX4 SITL's SIH runs on its own lockstep clock that drifts from wall
-    time (sim/wall seen from 0.86 to 1.05), so the rate is fitted (least squares over a window) and the
-    offset taken from the *least delayed* sample: a message is always received after it was stamped, so
-    ``vehicle_i - rate * local_i`` is at most the true offset and its maximum over the window is the estimate.
+    time (sim/wall seen from 0.86 to 1.05), so the rate is fitted (least squares over ``window_s``). The
+    offset comes from the *least delayed* recent sample: a message is always received after it was stamped,
+    so ``vehicle_i - rate * local_i`` is at most the true offset and its maximum is the estimate. That
+    maximum is taken over the last ``offset_window_s`` only: a vehicle clock that paused or slowed (a stalled
+    simulator that did not catch up) puts its earlier samples above the line for as long as they are kept,
+    and a 20 s maximum stepped the mapping back by the whole pause when they left, 20 s later.
     A vehicle reboot (its clock jumping back) restarts the fit.
     """
 
-    def __init__(self, window_s: float = 20.0, min_samples: int = 20, refit_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        window_s: float = 20.0,
+        min_samples: int = 20,
+        refit_s: float = 1.0,
+        offset_window_s: float = 1.0,
+    ) -> None:
         self.window_s = window_s
         self.min_samples = min_samples
         #: The rate is refitted over the window at most this often, s (the offset follows every sample).
         self.refit_s = refit_s
+        self.offset_window_s = offset_window_s
         self._samples: deque[tuple[float, float]] = deque()
+        #: (local s, vehicle - rate * local) of the samples in the offset window, values decreasing: the
+        #: front is the window's maximum (a sliding-window maximum, O(1) per sample).
+        self._offsets: deque[tuple[float, float]] = deque()
         self.rate = 1.0
         self.offset_s: float | None = None
         self.resets = 0
         self._fitted_at_s = -math.inf
-        self._fitted_n = 0
 
     def add(self, vehicle_s: float, local_s: float) -> None:
         """Record that a message stamped ``vehicle_s`` arrived at local time ``local_s``.
 
-        O(1) per sample between refits: a refit (least squares over the window, then the offset as the
-        maximum of ``vehicle - rate * local``) costs O(window) and runs once per ``refit_s``, and while
-        fewer than twice ``min_samples`` samples are in (the start, where the rate estimate moves most).
-        At 100 Hz over a 20 s window, refitting at every sample cost ~3 % of the daemon's CPU.
+        O(1) per sample between refits: a refit (least squares over the window) costs O(window) and runs
+        once per ``refit_s``, and while fewer than twice ``min_samples`` samples are in (the start, where the
+        rate estimate moves most). At 100 Hz over a 20 s window, refitting at every sample cost ~3 % of the
+        daemon's CPU.
         """
         if self._samples and vehicle_s < self._samples[-1][0] - 1.0:
             self._samples.clear()  # the vehicle rebooted: its clock restarted
+            self._offsets.clear()
             self.resets += 1
             self._fitted_at_s = -math.inf
         self._samples.append((vehicle_s, local_s))
@@ -296,14 +309,22 @@ class VehicleTimeModel:
             self._samples.popleft()
         n = len(self._samples)
         if local_s - self._fitted_at_s >= self.refit_s or n < 2 * self.min_samples or self.offset_s is None:
-            self._fit()
+            self._fit(local_s)
             self._fitted_at_s = local_s
         else:
-            # The least delayed sample sets the offset: a new one can only raise it (old ones leave at the
-            # next refit).
-            self.offset_s = max(self.offset_s, vehicle_s - self.rate * local_s)
+            self._push_offset(local_s, vehicle_s - self.rate * local_s)
+        offsets = self._offsets
+        while len(offsets) > 1 and local_s - offsets[0][0] > self.offset_window_s:
+            offsets.popleft()
+        self.offset_s = offsets[0][1]
 
-    def _fit(self) -> None:
+    def _push_offset(self, local_s: float, value: float) -> None:
+        offsets = self._offsets
+        while offsets and offsets[-1][1] <= value:
+            offsets.pop()
+        offsets.append((local_s, value))
+
+    def _fit(self, now_s: float) -> None:
         n = len(self._samples)
         if n >= self.min_samples:
             mv = sum(v for v, _ in self._samples) / n
@@ -313,7 +334,10 @@ class VehicleTimeModel:
                 slv = sum((lo - ml) * (v - mv) for v, lo in self._samples)
                 self.rate = min(max(slv / sll, 0.5), 2.0)
         rate = self.rate
-        self.offset_s = max(v - rate * lo for v, lo in self._samples)
+        self._offsets.clear()
+        for v, lo in self._samples:
+            if now_s - lo <= self.offset_window_s:
+                self._push_offset(lo, v - rate * lo)
 
     @property
     def ready(self) -> bool:
@@ -333,50 +357,75 @@ class VehicleTimeModel:
         return (vehicle_s - self.offset_s) / self.rate
 
 
+#: A step back of the vehicle-time mapping larger than this is not waited out: the daemon clock goes on
+#: from where it is at the vehicle's pace (a pause of the vehicle's clock is time the daemon does not get
+#: back). Smaller ones (the fit settling, message jitter) are held, which costs at most this much, s.
+REANCHOR_BACK_STEP_S = 0.02
+
+
 class VehicleClock:
-    """A clock that runs at the vehicle's rate (PX4 SITL's lockstep time), never backwards.
+    """A clock that runs at the vehicle's rate (PX4 SITL's lockstep time), never backwards, never still.
 
     Daemon time starts as local monotonic time; once the vehicle-time fit is ready it is anchored there and
     advances as the vehicle's clock does: ``t = anchor + (vehicle(local) - vehicle(anchor))``. So the
     reference, the filters and the 100 Hz loop keep the vehicle's pace even when SITL runs at 0.86-1.05x
     wall time. Feed it with :meth:`observe` for every message stamped with the vehicle's time.
+
+    When the mapping steps back (the vehicle's clock paused and the daemon had run on), the clock is
+    re-anchored where it stands instead of standing still until the vehicle catches up: the 100 Hz loop
+    ticks on this clock, and a clock standing still for 1.5-2.4 s sent no setpoints for as long (PX4 left
+    OFFBOARD).
     """
 
     def __init__(self, model: VehicleTimeModel | None = None, local: MonotonicClock | None = None) -> None:
         self.model = model or VehicleTimeModel()
         self.local = local or MonotonicClock()
-        self._anchor_local: float | None = None
-        self._anchor_vehicle = 0.0
+        t0 = self.local.now()
+        #: daemon time = anchor_daemon + (reference(local) - anchor_reference), the reference being the
+        #: vehicle's fitted clock when ``_on_vehicle``, else local time (before the fit, after a reboot).
+        self._anchor_daemon = t0
+        self._anchor_reference = t0
+        self._on_vehicle = False
         self._last = -math.inf
+        #: How often the mapping stepped back by more than REANCHOR_BACK_STEP_S and was re-anchored.
+        self.reanchors = 0
+
+    def _reference(self, local_s: float) -> float:
+        return self.model.to_vehicle(local_s) if self._on_vehicle else local_s
+
+    def _anchor(self, daemon_s: float, local_s: float, on_vehicle: bool) -> None:
+        self._on_vehicle = on_vehicle
+        self._anchor_daemon = daemon_s
+        self._anchor_reference = self._reference(local_s)
 
     def observe(self, vehicle_s: float) -> None:
         """Record a message stamped ``vehicle_s`` (vehicle clock) arriving now."""
+        local = self.local.now()
+        before = self.now()
         resets = self.model.resets
-        self.model.add(vehicle_s, self.local.now())
-        if self.model.resets != resets and self._anchor_local is not None:
-            # The vehicle rebooted: re-anchor so daemon time continues from where it is.
-            self._anchor_local = None
-        if self._anchor_local is None and self.model.ready:
-            local = self.local.now()
-            self._anchor_local = self._daemon_from_local(local)
-            self._anchor_vehicle = self.model.to_vehicle(local)
-
-    def _daemon_from_local(self, local_s: float) -> float:
-        if self._anchor_local is None:
-            return local_s
-        return self._anchor_local + (self.model.to_vehicle(local_s) - self._anchor_vehicle)
+        self.model.add(vehicle_s, local)
+        if self.model.resets != resets:
+            # The vehicle rebooted: go on from here on local time until the fit is ready again.
+            self._anchor(before, local, on_vehicle=False)
+        elif not self._on_vehicle and self.model.ready:
+            self._anchor(before, local, on_vehicle=True)
 
     def now(self) -> float:
         """Return the daemon's time, s: local before the fit is ready, the vehicle's pace after."""
-        t = max(self._daemon_from_local(self.local.now()), self._last)
+        local = self.local.now()
+        t = self._anchor_daemon + (self._reference(local) - self._anchor_reference)
+        if t < self._last - REANCHOR_BACK_STEP_S:
+            self.reanchors += 1
+            self._anchor(self._last, local, self._on_vehicle)
+            t = self._last
+        t = max(t, self._last)
         self._last = t
         return t
 
     def to_local(self, t_s: float) -> float:
         """Return the local monotonic time at which the daemon clock reads ``t_s``."""
-        if self._anchor_local is None:
-            return t_s
-        return self.model.to_local(self._anchor_vehicle + (t_s - self._anchor_local))
+        reference = self._anchor_reference + (t_s - self._anchor_daemon)
+        return self.model.to_local(reference) if self._on_vehicle else reference
 
     async def sleep_until(self, t_s: float) -> None:
         """Return when the daemon clock reads ``t_s``."""
