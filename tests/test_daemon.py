@@ -183,6 +183,8 @@ def test_that_one_daemon_flies_two_missions_in_a_row_each_into_its_own_readable_
     second = rig.fly(back)
     assert second["last_outcome"] == "route complete", second["last_outcome"]
     assert second["flights_completed"] == 2 and second["link"]["armed"] is False
+    gc_pauses = second["cpu"]["gc"]  # the collector's pauses over two flights, for the CPU budget
+    assert gc_pauses["collections"][0] > 0 and gc_pauses["max_ms"][0] > 0.0, gc_pauses
     log1_again, log2 = rig.flight_dirs()
     assert log1_again == log1 and log2 != log1
     for log, mission in ((log1, SHORT_HOP), (log2, back)):

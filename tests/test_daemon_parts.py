@@ -1,8 +1,9 @@
-"""Daemon building blocks: sd_notify, mailboxes and queues, the deadline ticker."""
+"""Daemon building blocks: sd_notify, mailboxes and queues, the deadline ticker, the GC pause meter."""
 
 from __future__ import annotations
 
 import asyncio
+import gc
 import itertools
 import socket
 import statistics
@@ -15,6 +16,7 @@ import pytest
 
 from companion.channels import DropOldestQueue, LatestMailbox
 from companion.daemon.clock import LoopStats, ManualClock, MonotonicClock, ticker
+from companion.daemon.cpu import GcPauses
 from companion.daemon.notify import Notifier
 
 
@@ -361,3 +363,25 @@ def test_that_a_wakeup_runs_an_extra_tick_at_once_and_leaves_the_grid_where_it_w
     assert all(abs(d - round(d / 0.01) * 0.01) < 1e-9 for d in grid)
     assert [round(d / 0.01) for d in grid] == [0, 1, 2, 3, 4]
 
+
+def test_that_gc_pauses_are_counted_per_generation_while_the_hook_is_installed() -> None:
+    pauses = GcPauses()
+    gc.collect()
+    assert pauses.summary()["collections"] == [0, 0, 0], "no hook before start()"
+    pauses.start()
+    try:
+        garbage = []
+        for _ in range(200):  # reference cycles: only the collector frees them
+            a: list[object] = []
+            a.append(a)
+            garbage.append(a)
+        del garbage, a
+        gc.collect()
+        gc.collect(0)
+        s = pauses.summary()
+        assert s["collections"][2] >= 1 and s["collections"][0] >= 1, s
+        assert 0.0 < s["max_ms"][2] <= s["total_ms"][2], s
+    finally:
+        pauses.close()
+    gc.collect()
+    assert pauses.summary()["collections"][2] == s["collections"][2], "no counting after close()"

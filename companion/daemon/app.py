@@ -36,7 +36,7 @@ from companion.config import Config, control_law, flight_params, to_builtins
 from companion.control.command import AttitudeThrustCommand
 from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock, Wakeup
 from companion.daemon.control_socket import ControlServer
-from companion.daemon.cpu import CpuMeter
+from companion.daemon.cpu import CpuMeter, GcPauses
 from companion.daemon.notify import Notifier
 from companion.daemon.preflight import check_paths
 from companion.daemon.store import StateStore
@@ -135,6 +135,7 @@ class Daemon:
         self.pending: list[Command] = []
         self.loop_stats = LoopStats()
         self.cpu = CpuMeter()
+        self.gc_pauses = GcPauses()
         self._cpu_percent = math.nan
         self.flight_log: FlightLogWriter | None = None
         self.latest = _Latest()
@@ -178,6 +179,7 @@ class Daemon:
         # The camera and vision threads run Python too; with the default 5 ms GIL switch interval a tick
         # can wait that long for the interpreter. 0.5 ms keeps the loop's lateness well under a millisecond.
         sys.setswitchinterval(self.config.daemon.gil_switch_interval_ms / 1000.0)
+        self.gc_pauses.start()
         if install_signal_handlers:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self.request_stop)
@@ -214,7 +216,12 @@ class Daemon:
             await self._server.close()
             vision_pool.shutdown(wait=False, cancel_futures=True)
             self.store.save_flight(self._flight_record())
-            self.log.info("companion daemon stopped", flights=self.executive.flights_completed)
+            self.gc_pauses.close()
+            self.log.info(
+                "companion daemon stopped",
+                flights=self.executive.flights_completed,
+                gc=self.gc_pauses.summary(),
+            )
         return 0
 
     def _load_stored_mission(self) -> None:
@@ -678,6 +685,7 @@ class Daemon:
 
     def _cpu_summary(self) -> dict[str, Any]:
         out = self.cpu.summary()
+        out["gc"] = self.gc_pauses.summary()
         sections = dict(out["loop_sections_cpu_s"])  # type: ignore[call-overload]
         receive = getattr(self.link, "receive_cpu_s", None)
         if receive is not None:

@@ -8,6 +8,7 @@ MAVLink receive path, the camera hand-off) are timed with ``time.thread_time`` w
 
 from __future__ import annotations
 
+import gc
 import os
 import threading
 import time
@@ -75,4 +76,47 @@ class CpuMeter:
             "cpu_s": round(cpu - self._cpu0, 3),
             "threads_cpu_s": {k: round(v, 3) for k, v in sorted(thread_cpu_s().items())},
             "loop_sections_cpu_s": {k: round(v, 3) for k, v in sorted(self.sections.items())},
+        }
+
+
+class GcPauses:
+    """The garbage collector's pauses of this process: how many per generation, their total and longest, ms.
+
+    A full (generation 2) collection walks every tracked object: ~0.1 s with the daemon's ~110 000 objects on
+    this x86 VM, several times that on a Pi, with no thread running Python. Measured over a route-A flight
+    here: ~40 young collections (<= 20 ms each), no full one. Installed as a ``gc.callbacks`` hook.
+    """
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.total_ms = [0.0, 0.0, 0.0]
+        self.max_ms = [0.0, 0.0, 0.0]
+        self._t0 = 0.0
+
+    def start(self) -> None:
+        """Install the hook."""
+        if self._on_gc not in gc.callbacks:
+            gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        g = min(max(int(info.get("generation", 0)), 0), 2)
+        ms = (time.perf_counter() - self._t0) * 1000.0
+        self.count[g] += 1
+        self.total_ms[g] += ms
+        self.max_ms[g] = max(self.max_ms[g], ms)
+
+    def close(self) -> None:
+        """Remove the hook."""
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+
+    def summary(self) -> dict[str, object]:
+        """Return the pauses for ``status``: per generation 0/1/2, count, total and longest, ms."""
+        return {
+            "collections": list(self.count),
+            "total_ms": [round(v, 1) for v in self.total_ms],
+            "max_ms": [round(v, 1) for v in self.max_ms],
         }
