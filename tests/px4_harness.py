@@ -26,6 +26,7 @@ from pymavlink import mavutil
 
 from companion.config import load_config
 from companion.link import px4 as px4_modes
+from companion.link.telemetry import GeodeticOrigin, ground_truth_from_hil
 from companion.link.transport import parse_connection
 from companion.sim.px4 import (
     CAMERA_TRUTH_RATE_HZ,
@@ -46,8 +47,12 @@ GCS_PORT = 14550
 class GroundStation:
     """A pymavlink GCS on PX4's GCS link: the newest mode and landed state, and commands to PX4."""
 
-    def __init__(self) -> None:
+    def __init__(self, origin: GeodeticOrigin | None = None) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{GCS_PORT}", source_system=255)
+        #: SIH's geodetic origin, to turn HIL_STATE_QUATERNION (after :meth:`request_truth`) into ENU.
+        self.origin = origin
+        #: Every (monotonic s, true ENU position m) SIH reported on this link.
+        self.truth: list[tuple[float, tuple[float, float, float]]] = []
         self.mode: str | None = None
         self.armed = False
         self.landed_state: int | None = None
@@ -70,6 +75,17 @@ class GroundStation:
                 self.history.append((time.monotonic(), self.mode, self.armed))
             elif name == "EXTENDED_SYS_STATE":
                 self.landed_state = int(msg.landed_state)
+            elif name == "HIL_STATE_QUATERNION" and self.origin is not None:
+                now = time.monotonic()
+                p = ground_truth_from_hil(msg, now, self.origin).position_m
+                self.truth.append((now, (float(p[0]), float(p[1]), float(p[2]))))
+
+    def request_truth(self, rate_hz: float = 10.0) -> None:
+        """Ask PX4 to stream SIH's HIL_STATE_QUATERNION on this link too: the truth with no daemon there."""
+        self.conn.mav.command_long_send(
+            1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+            mavutil.mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 1e6 / rate_hz, 0, 0, 0, 0, 0,
+        )  # fmt: skip
 
     def wait(self, predicate: Any, timeout_s: float, what: str) -> None:
         """Return once ``predicate(self)`` holds; AssertionError with the mode history after ``timeout_s``."""
@@ -221,7 +237,8 @@ class Px4Rig(SimRig):
             self.relay = LinkRelay(self.daemon_port, **self.relay_options)
         self.px4.start(self.run_dir / "px4-console.log")
         self.px4.wait_ready(90.0)
-        self.gcs = GroundStation()
+        o = self.config.link.truth.origin
+        self.gcs = GroundStation(GeodeticOrigin(o.latitude_deg, o.longitude_deg, o.altitude_m))
         self.camera_proc.start(self.run_dir / "camera-sim.log")
         wait_for_socket(
             Path(self.config.camera.socket), self.camera_proc, self.run_dir / "camera-sim.log", 60.0

@@ -8,6 +8,7 @@ Skipped without ``COMPANION_PX4_BUILD``; PX4's ports are fixed, so run them in a
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from collections.abc import Iterator
@@ -21,6 +22,7 @@ from test_px4_sitl import _events, _fly, _why, px4_build  # noqa: F401  (px4_bui
 
 from companion.flightlog import read_events
 from companion.link import px4 as px4_modes
+from companion.missions import load_mission
 from companion.report import make_report
 from companion.sim.px4 import Px4Build
 
@@ -75,9 +77,10 @@ def test_that_a_sigkilled_daemon_leaves_px4_to_land_and_the_restarted_one_never_
 ) -> None:
     # COM_OBL_RC_ACT = 4: on offboard loss PX4 lands (the default, Position, descends without sticks).
     rig: Px4Rig = make_rig(params={"COM_OBL_RC_ACT": "4"})
-    _on_route(rig, 4.0)
     assert rig.daemon is not None and rig.gcs is not None
     gcs = rig.gcs
+    gcs.request_truth(10.0)
+    _on_route(rig, 4.0)
     rig.daemon.kill()  # SIGKILL: no landing, no goodbye
     rig.daemon.wait()
     killed = time.monotonic()
@@ -87,6 +90,16 @@ def test_that_a_sigkilled_daemon_leaves_px4_to_land_and_the_restarted_one_never_
     assert 0.5 <= left_s <= 3.0, left_s
     assert gcs.mode == "AUTO.LAND", gcs.history[-10:]
     gcs.wait(lambda g: g.landed_state == ON_GROUND and not g.armed, 40.0, "PX4 landed and disarmed")
+    # Inside route A's geofence (plus the executive's margin) all the way down, by SIH's truth.
+    after_kill = [p for t, p in gcs.truth if t >= killed]
+    assert len(after_kill) > 20, f"{len(after_kill)} truth samples from PX4 after the kill"
+    fence, margin = load_mission(ROUTE_A).geofence, rig.config.executive.geofence_margin_m
+    assert fence is not None
+    x_lo, x_hi = fence.min_x_m - margin, fence.max_x_m + margin
+    y_lo, y_hi = fence.min_y_m - margin, fence.max_y_m + margin
+    outside = [p for p in after_kill if not (x_lo <= p[0] <= x_hi and y_lo <= p[1] <= y_hi)]
+    highest = max(p[2] for p in after_kill)
+    assert not outside and highest <= fence.max_z_m + margin, (outside[:5], highest)
 
     before = len(rig.events())
     rig.start_daemon()  # what systemd's Restart=on-failure does
@@ -187,3 +200,45 @@ def test_that_a_3_s_link_blackout_mid_route_on_px4_is_left_to_px4s_failsafe_and_
     assert not requests, "no arm/OFFBOARD request after the link came back"
     # PX4's offboard-loss action (COM_OBL_RC_ACT 0: Position, without sticks a descent) brings it down.
     gcs.wait(lambda g: g.landed_state == ON_GROUND, 60.0, "PX4 to land")
+
+
+def _signing_key(tmp_path: Path) -> Path:
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    return key_file
+
+
+def test_that_a_keyed_daemon_refuses_px4s_unsigned_messages_says_why_and_never_flies(
+    make_rig: Any, tmp_path: Path
+) -> None:
+    # PX4 v1.16's mavlink module has no message signing: with a key and link.signing.require (the default)
+    # the daemon must say so at start, stay off the link, and refuse a start with that reason.
+    rig: Px4Rig = make_rig(overrides=(f"link.signing.key_file={_signing_key(tmp_path)}",))
+    assert rig.gcs is not None
+    said = "the autopilot's messages are unsigned: refused (link.signing.require: true)"
+    deadline = time.monotonic() + 60.0
+    while said not in rig.daemon_text() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert said in rig.daemon_text(), rig.daemon_text()[-3000:]
+    assert rig.daemon_text().count(said) == 1, "said once, not per message"
+    status = rig.status()
+    assert status["state"] == "wait_link", status["state"]
+    assert status["link"]["counters"]["parse_unsigned_rejected"] > 100, status["link"]
+    refused = rig.ops("start")
+    assert refused.returncode != 0, refused.stdout
+    assert not [h for h in rig.gcs.history if h[2]], "PX4 armed"
+
+
+def test_that_a_keyed_daemon_told_to_accept_unsigned_flies_route_a_on_px4_with_its_own_messages_signed(
+    make_rig: Any, tmp_path: Path
+) -> None:
+    # link.signing.require: false is the explicit choice for a peer that cannot sign (a wired link): PX4
+    # accepts signed MAVLink 2 frames without checking them, so the flight is the usual one.
+    key = _signing_key(tmp_path)
+    rig: Px4Rig = make_rig(overrides=(f"link.signing.key_file={key}", "link.signing.require=false"))
+    status = rig.fly(ROUTE_A, timeout_s=200.0)
+    assert status["last_outcome"] == "route complete", status["last_outcome"]
+    codec = status["link"]["counters"]
+    assert codec["parse_unsigned_accepted"] > 1000 and codec["parse_unsigned_rejected"] == 0, codec
+    assert "accepted (link.signing.require: false), ours signed" in rig.daemon_text()
