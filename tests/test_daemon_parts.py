@@ -186,10 +186,10 @@ def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> N
     assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)
 
 
-def _longest_hold_s(clock: Any, local: Any, vehicle_times: Any, dt_s: float = 0.01) -> float:
+def _hold_and_step_s(clock: Any, local: Any, vehicle_times: Any, dt_s: float = 0.01) -> tuple[float, float]:
     """Fly ``clock`` through ``vehicle_times`` (one per 10 ms of local time, None: no message); return the
-    longest stretch of local time over which the clock did not advance, s."""
-    longest = held = 0.0
+    longest stretch of local time over which the clock did not advance, and its largest step, s."""
+    longest = held = step = 0.0
     last = clock.now()
     for v in vehicle_times:
         local.t += dt_s
@@ -197,16 +197,17 @@ def _longest_hold_s(clock: Any, local: Any, vehicle_times: Any, dt_s: float = 0.
             clock.observe(v)
         now = clock.now()
         held = held + dt_s if now <= last else 0.0
-        longest = max(longest, held)
+        longest, step = max(longest, held), max(step, now - last)
         last = now
-    return longest
+    return longest, step
 
 
-def test_that_a_vehicle_clock_that_paused_never_stops_the_daemon_clock_later() -> None:
-    # sih-quad flights lost OFFBOARD to 1.5-2.4 s with no tick: vehicle-sim's clock had paused ~20 s before
-    # (a stall it did not catch up), the fit's offset came from the window's least-delayed sample, which
-    # was before the pause, and when that sample left the 20 s window the mapping stepped back by the pause.
-    # Holding "never backwards" then stopped the daemon clock - and the 100 Hz loop - for as long.
+def test_that_the_vehicle_clock_follows_the_vehicles_pace_but_never_its_pauses_or_jumps() -> None:
+    # sih-quad flights lost OFFBOARD to 1.5-2.4 s with no tick while the loop was alive: vehicle-sim's clock
+    # had paused ~20 s before (a stall it did not catch up), the fit's offset was the 20 s window's maximum,
+    # the pre-pause sample, and when it left the window the mapping stepped back by the pause; "never
+    # backwards" then stood the daemon clock - and the 100 Hz loop on it - still for as long. A vehicle
+    # clock that jumps ahead (a catch-up under 50 % steal) aged every heartbeat by 3 s at once: link lost.
     from companion.daemon.clock import VehicleClock
 
     class FakeLocal(MonotonicClock):
@@ -218,19 +219,30 @@ def test_that_a_vehicle_clock_that_paused_never_stops_the_daemon_clock_later() -
             return self.t
 
     rng = np.random.default_rng(3)
-    for pauses in ([(20.0, 1.5)], [(20.0, 0.3), (20.4, 0.3), (20.8, 0.3)]):
+    cases = {
+        "a 1.5 s pause": ([(20.0, 1.5)], []),
+        "3 x 0.3 s pauses": ([(20.0, 0.3), (20.4, 0.3), (20.8, 0.3)], []),
+        "a 3 s jump ahead": ([], [(30.0, 3.0)]),
+    }
+    for name, (pauses, jumps) in cases.items():
         local = FakeLocal()
         clock = VehicleClock(local=local)
         times: list[float | None] = []
         v = 5.0
-        for k in range(6000):  # 60 s at 100 Hz, messages 0-10 ms late
+        for k in range(6000):  # 60 s at 100 Hz, 0.93x wall time (SIH), messages 0-10 ms late
             el = k * 0.01
             if any(a <= el < a + d for a, d in pauses):
                 times.append(None)  # the vehicle's clock stands still: nothing is sent
                 continue
-            v += 0.01
+            v += 0.0093 + sum(j for a, j in jumps if abs(el - a) < 0.005)
             times.append(v - float(rng.uniform(0.0, 0.01)))
-        assert _longest_hold_s(clock, local, times) <= 0.03, pauses
+        held, step = _hold_and_step_s(clock, local, times)
+        assert held <= 0.03 and step <= 0.06, (name, held, step)
+        assert clock.reanchors >= 1, name
+        # Between the steps it keeps the vehicle's pace.
+        t0, l0 = clock.now(), local.t
+        _hold_and_step_s(clock, local, [v + 0.0093 * (i + 1) for i in range(500)])
+        assert (clock.now() - t0) / (local.t - l0) == pytest.approx(0.93, abs=0.01), name
 
 
 def test_that_a_position_sigma_blip_is_forgiven_but_a_lasting_one_or_a_long_gap_is_not() -> None:

@@ -267,7 +267,12 @@ class VehicleTimeModel:
     maximum is taken over the last ``offset_window_s`` only: a vehicle clock that paused or slowed (a stalled
     simulator that did not catch up) puts its earlier samples above the line for as long as they are kept,
     and a 20 s maximum stepped the mapping back by the whole pause when they left, 20 s later.
-    A vehicle reboot (its clock jumping back) restarts the fit.
+
+    A step of the vehicle's clock (the mapping at the newest sample moves by more than ``step_s``: a pause,
+    or a jump ahead to catch up) starts the window afresh, keeping the rate, so that the least-squares rate
+    is never fitted across a step (a 3 s jump in a 20 s window reads as a rate 15 % fast); the rate is
+    refitted once the window spans ``min_span_s`` again. A vehicle reboot (its clock jumping back by more
+    than a second) restarts the fit.
     """
 
     def __init__(
@@ -276,9 +281,14 @@ class VehicleTimeModel:
         min_samples: int = 20,
         refit_s: float = 1.0,
         offset_window_s: float = 1.0,
+        step_s: float = 0.05,
+        min_span_s: float = 5.0,
     ) -> None:
         self.window_s = window_s
         self.min_samples = min_samples
+        self.step_s = step_s
+        #: The rate is fitted only over at least this much time (10 ms of jitter over 0.3 s is 3 %), s.
+        self.min_span_s = min_span_s
         #: The rate is refitted over the window at most this often, s (the offset follows every sample).
         self.refit_s = refit_s
         self.offset_window_s = offset_window_s
@@ -289,14 +299,15 @@ class VehicleTimeModel:
         self.rate = 1.0
         self.offset_s: float | None = None
         self.resets = 0
+        #: How often the vehicle's clock stepped (paused or jumped) and the window started afresh.
+        self.steps = 0
         self._fitted_at_s = -math.inf
 
     def add(self, vehicle_s: float, local_s: float) -> None:
         """Record that a message stamped ``vehicle_s`` arrived at local time ``local_s``.
 
         O(1) per sample between refits: a refit (least squares over the window) costs O(window) and runs
-        once per ``refit_s``, and while fewer than twice ``min_samples`` samples are in (the start, where the
-        rate estimate moves most). At 100 Hz over a 20 s window, refitting at every sample cost ~3 % of the
+        once per ``refit_s``. At 100 Hz over a 20 s window, refitting at every sample cost ~3 % of the
         daemon's CPU.
         """
         if self._samples and vehicle_s < self._samples[-1][0] - 1.0:
@@ -304,15 +315,26 @@ class VehicleTimeModel:
             self._offsets.clear()
             self.resets += 1
             self._fitted_at_s = -math.inf
+            self.rate = 1.0
+        before = None if self.offset_s is None or not self._samples else self.to_vehicle(local_s)
         self._samples.append((vehicle_s, local_s))
         while self._samples and local_s - self._samples[0][1] > self.window_s:
             self._samples.popleft()
-        n = len(self._samples)
-        if local_s - self._fitted_at_s >= self.refit_s or n < 2 * self.min_samples or self.offset_s is None:
+        if local_s - self._fitted_at_s >= self.refit_s or self.offset_s is None:
             self._fit(local_s)
             self._fitted_at_s = local_s
         else:
             self._push_offset(local_s, vehicle_s - self.rate * local_s)
+        self._trim_offsets(local_s)
+        if before is not None and abs(self.to_vehicle(local_s) - before) > self.step_s:
+            # The vehicle's clock stepped: what came before it says nothing of its rate any more.
+            self.steps += 1
+            self._samples = deque([(vehicle_s, local_s)])
+            self._offsets.clear()
+            self._push_offset(local_s, vehicle_s - self.rate * local_s)
+            self.offset_s = self._offsets[0][1]
+
+    def _trim_offsets(self, local_s: float) -> None:
         offsets = self._offsets
         while len(offsets) > 1 and local_s - offsets[0][0] > self.offset_window_s:
             offsets.popleft()
@@ -326,7 +348,7 @@ class VehicleTimeModel:
 
     def _fit(self, now_s: float) -> None:
         n = len(self._samples)
-        if n >= self.min_samples:
+        if n >= self.min_samples and self._samples[-1][1] - self._samples[0][1] >= self.min_span_s:
             mv = sum(v for v, _ in self._samples) / n
             ml = sum(lo for _, lo in self._samples) / n
             sll = sum((lo - ml) ** 2 for _, lo in self._samples)
@@ -357,10 +379,12 @@ class VehicleTimeModel:
         return (vehicle_s - self.offset_s) / self.rate
 
 
-#: A step back of the vehicle-time mapping larger than this is not waited out: the daemon clock goes on
-#: from where it is at the vehicle's pace (a pause of the vehicle's clock is time the daemon does not get
-#: back). Smaller ones (the fit settling, message jitter) are held, which costs at most this much, s.
-REANCHOR_BACK_STEP_S = 0.02
+#: A step of the vehicle-time mapping (against the daemon clock run on at the vehicle's rate since it was
+#: last read) larger than this is not followed: the clock is re-anchored where it stands. A pause of the
+#: vehicle's clock (a stalled simulator that did not catch up) or a catch-up jump of it are steps of the
+#: vehicle's own time, not of ours: following a 3 s jump ended a flight on "link lost", holding still
+#: through a 1.5 s step back sent no setpoints for as long. Smaller steps (the fit settling) are followed, s.
+REANCHOR_STEP_S = 0.05
 
 
 class VehicleClock:
@@ -371,10 +395,11 @@ class VehicleClock:
     reference, the filters and the 100 Hz loop keep the vehicle's pace even when SITL runs at 0.86-1.05x
     wall time. Feed it with :meth:`observe` for every message stamped with the vehicle's time.
 
-    When the mapping steps back (the vehicle's clock paused and the daemon had run on), the clock is
-    re-anchored where it stands instead of standing still until the vehicle catches up: the 100 Hz loop
-    ticks on this clock, and a clock standing still for 1.5-2.4 s sent no setpoints for as long (PX4 left
-    OFFBOARD).
+    It follows the vehicle's pace, never its jumps: when the mapping steps by more than REANCHOR_STEP_S
+    from where this clock would be at the vehicle's rate (the vehicle's clock paused, or jumped to catch
+    up), the clock is re-anchored there. The 100 Hz loop ticks on this clock and every age is judged on it:
+    standing still for a 1.5-2.4 s step back sent no setpoints for as long (PX4 left OFFBOARD), following a
+    3 s jump aged every heartbeat by 3 s ("link lost").
     """
 
     def __init__(self, model: VehicleTimeModel | None = None, local: MonotonicClock | None = None) -> None:
@@ -387,7 +412,8 @@ class VehicleClock:
         self._anchor_reference = t0
         self._on_vehicle = False
         self._last = -math.inf
-        #: How often the mapping stepped back by more than REANCHOR_BACK_STEP_S and was re-anchored.
+        self._last_local = t0
+        #: How often the mapping stepped by more than REANCHOR_STEP_S and the clock was re-anchored.
         self.reanchors = 0
 
     def _reference(self, local_s: float) -> float:
@@ -414,12 +440,15 @@ class VehicleClock:
         """Return the daemon's time, s: local before the fit is ready, the vehicle's pace after."""
         local = self.local.now()
         t = self._anchor_daemon + (self._reference(local) - self._anchor_reference)
-        if t < self._last - REANCHOR_BACK_STEP_S:
-            self.reanchors += 1
-            self._anchor(self._last, local, self._on_vehicle)
-            t = self._last
+        if self._last > -math.inf:
+            rate = self.model.rate if self._on_vehicle else 1.0
+            expected = self._last + rate * (local - self._last_local)
+            if abs(t - expected) > REANCHOR_STEP_S:
+                self.reanchors += 1
+                self._anchor(expected, local, self._on_vehicle)
+                t = expected
         t = max(t, self._last)
-        self._last = t
+        self._last, self._last_local = t, local
         return t
 
     def to_local(self, t_s: float) -> float:
