@@ -433,6 +433,10 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_pre
     start = next(t for t, e in transitions if e.endswith("at the route's start"))
     dropout = next(t for t, e in transitions if e.startswith("camera fault dropout started"))
     failsafe = next(t for t, e in transitions if "failsafe (no camera fix" in e)
+    # The log says what the camera path was doing: here frames dropped by the injected fault (the capture
+    # counts them), none refused by the vision pipeline.
+    why = next(e for _, e in transitions if e.startswith("camera: last frame handed over"))
+    assert "capture {'frames':" in why and "vision {'frames':" in why, why
     # Timed from what happened, not from the nominal camera rate: the dropout began at its first dropped
     # frame (a frame period and a host stall after 2.5 s at most), and the last fix is the one the flight log
     # holds at the failsafe (captured before the dropout, by a loaded camera maybe well before).

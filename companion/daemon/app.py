@@ -321,6 +321,8 @@ class Daemon:
             self.log.info("executive", transition=text, t_s=round(now, 3))
             if self.flight_log is not None:
                 self.flight_log.event(now, text)
+            if "no camera fix" in text:
+                self._say_why_no_fix(now)
         for text in decision.refusals:
             self.log.warning("executive refused", reason=text)
         if decision.state is not previous:
@@ -564,6 +566,20 @@ class Daemon:
                         self._fix_wakeup.set()
         finally:
             await asyncio.to_thread(capture.stop)
+
+    def _say_why_no_fix(self, now: float) -> None:
+        """Log (and put in the flight log) what the camera path last did: frames read, rejected and why."""
+        delivered = max(self._delivered.values(), default=math.nan)
+        counters = self.vision_counters
+        rejects = {} if counters is None else {k: v for k, v in asdict(counters).items() if v}
+        text = (
+            f"camera: last frame handed over {now - delivered:.2f} s ago; "
+            f"capture {asdict(self.capture_stats) if self.capture_stats is not None else 'none'}; "
+            f"vision {rejects}"
+        )
+        self.log.warning("no camera fix", detail=text)
+        if self.flight_log is not None:
+            self.flight_log.event(now, text)
 
     def _camera_fault_event(self, text: str) -> None:
         self.log.warning("injected fault", fault=text)
