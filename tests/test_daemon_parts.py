@@ -87,6 +87,48 @@ def test_that_the_ticker_skips_missed_ticks_instead_of_bursting() -> None:
     assert asyncio.run(run()) == [0, 1, 2, 5, 6]
 
 
+def test_that_ticks_that_overrun_their_period_still_let_the_receive_path_read() -> None:
+    # A starved host: every tick's work takes longer than the 10 ms period, so every next tick is already
+    # due. The ticker must still hand the event loop over between ticks, or datagrams wait unread in the
+    # socket while ticks run (0.4 s of unread telemetry ended a sih-quad flight on "link lost").
+    async def run() -> tuple[int, int]:
+        loop = asyncio.get_running_loop()
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.setblocking(False)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        read = 0
+
+        def on_readable() -> None:
+            nonlocal read
+            while True:
+                try:
+                    rx.recv(64)
+                except BlockingIOError:
+                    return
+                read += 1
+
+        loop.add_reader(rx.fileno(), on_readable)
+        ticks = 0
+        try:
+            async for _tick in ticker(MonotonicClock(), 0.01):
+                tx.sendto(b"attitude", rx.getsockname())
+                end = time.perf_counter() + 0.015  # 15 ms of work in a 10 ms period
+                while time.perf_counter() < end:
+                    pass
+                ticks += 1
+                if ticks == 30:
+                    break
+        finally:
+            loop.remove_reader(rx.fileno())
+            rx.close()
+            tx.close()
+        return ticks, read
+
+    ticks, read = asyncio.run(run())
+    assert read >= ticks - 2, f"{read} datagrams read in {ticks} overrunning ticks"
+
+
 def test_that_the_real_ticker_wakes_on_a_10ms_grid_without_drift() -> None:
     period_s = 0.01
 

@@ -236,6 +236,12 @@ class Ticker:
         if self._t0 is None:
             self._t0 = self.clock.now()
         p = self.period_s
+        if self.clock.now() >= self._t0 + self._k * p:
+            # Already due (the last tick overran the period, the CPU is scarce): let the event loop run once
+            # all the same. Returning at once starved every other task - the MAVLink receive path above all -
+            # for as long as the ticks overran: on a starved host the telemetry went 0.4 s unread in the
+            # socket while ticks ran, and the flight ended on "link lost".
+            await asyncio.sleep(0)
         wake = self.wakeup
         if wake is not None:
             await wake.wait(self._t0 + self._k * p - self.clock.now() - self._spin_window_s)
