@@ -46,6 +46,14 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--log", type=Path, metavar="DIR", help="write the run as a flight log (see `companion report`)"
     )
+    p.add_argument(
+        "--daemon-nice",
+        type=int,
+        default=5,
+        metavar="N",
+        help="real time: run the daemon N nice levels below the simulated vehicle and camera, which stand "
+        "for hardware with its own CPU (default 5; 0: same priority)",
+    )
     p.set_defaults(run=run)
 
 
@@ -121,6 +129,7 @@ def run_realtime(args: argparse.Namespace, overrides: list[str]) -> int:
         seed=args.seed,
         timeout_s=args.timeout,
         progress=progress,
+        daemon_nice=max(0, args.daemon_nice),
     )
     if progress is not None:
         print()

@@ -178,8 +178,15 @@ def run_realtime_sim(
     seed: int = 0,
     timeout_s: float = 300.0,
     progress: Progress | None = None,
+    daemon_nice: int = 0,
 ) -> SimResult:
-    """Fly a mission with the real daemon against the simulated vehicle; return the outcome and figures."""
+    """Fly a mission with the real daemon against the simulated vehicle; return the outcome and figures.
+
+    ``daemon_nice`` > 0 lowers this process's (the daemon's) scheduling priority by that much once the
+    vehicle and camera processes are started: they stand for an autopilot and a camera with their own CPUs,
+    and starving them on a shared host fails flights for reasons no vehicle has. Irreversible for the
+    calling process: for a command-line run, not for a test process.
+    """
     scenario = load_scenario(scenario_name)
     if mission is None:
         if not isinstance(scenario.reference, RouteSpec):
@@ -210,6 +217,8 @@ def run_realtime_sim(
         camera.start(run_dir / "camera-sim.log")
         vehicle = VehicleProcess(scenario_name, vehicle_port, companion_port, camera_truth_port, seed)
         vehicle.start(run_dir / "vehicle-sim.log")
+        if daemon_nice > 0:
+            os.nice(daemon_nice)
         try:
             daemon = Daemon(config, scenario=scenario.name)
             flight = fly(daemon, mission_path, (vehicle, camera), timeout_s=timeout_s, progress=progress)
