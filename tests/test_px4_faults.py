@@ -224,9 +224,14 @@ def test_that_a_keyed_daemon_refuses_px4s_unsigned_messages_says_why_and_never_f
     assert rig.daemon_text().count(said) == 1, "said once, not per message"
     status = rig.status()
     assert status["state"] == "wait_link", status["state"]
-    assert status["link"]["counters"]["parse_unsigned_rejected"] > 100, status["link"]
+    first = status["link"]["counters"]["parse_unsigned_rejected"]
+    assert first > 0, status["link"]
     refused = rig.ops("start")
     assert refused.returncode != 0, refused.stdout
+    time.sleep(3.0)
+    status = rig.status()
+    assert status["state"] == "wait_link", status["state"]
+    assert status["link"]["counters"]["parse_unsigned_rejected"] > first, "PX4 goes on sending, refused"
     assert not [h for h in rig.gcs.history if h[2]], "PX4 armed"
 
 
