@@ -223,7 +223,7 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
         link={"faults": faults}, daemon={"log_queue_rows": 200, "faults": {"log_write_delay_ms": 20.0}}
     )
     rig.upload_and_start(SHORT_HOP)
-    rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
+    on_route = rig.poll(lambda s: s["state"] == "route", 40.0, "the route to start")
 
     # Hostile input while flying: the control socket, and datagrams from strangers on both UDP ports.
     rng = np.random.default_rng(11)
@@ -267,7 +267,11 @@ def test_that_duplicates_reordering_corruption_a_slow_disk_and_hostile_input_lea
     # Corrupted frames are refused by the codec's CRC and framing checks, never delivered.
     refused = sum(counters[f"parse_{k}"] for k in ("bad_crc", "garbage_bytes", "truncated", "malformed"))
     assert refused > 0 and counters["parse_frames_ok"] > 1000
-    assert status["loop"]["lateness_p50_ms"] < 1.0
+    # The hostile lines and stranger datagrams do not hold the loop up: its lateness p50 over the flight stays
+    # < 1 ms, or near what it was before them on a host that makes it later (10-28 % steal this stop:
+    # 1.0-3.8 ms p50 with another process busy on the second core, before and after this stop's changes).
+    before = on_route["loop"]["lateness_p50_ms"]
+    assert status["loop"]["lateness_p50_ms"] < max(1.0, 1.5 * before + 0.5), (before, status["loop"])
     assert status["control_socket"]["errors"] >= 60 and status["control_socket"]["internal_errors"] == 0
 
     flight = rig.flight_dirs()[-1]
@@ -436,7 +440,8 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_pre
     # The log says what the camera path was doing: here frames dropped by the injected fault (the capture
     # counts them), none refused by the vision pipeline.
     why = next(e for _, e in transitions if e.startswith("camera: last frame handed over"))
-    assert "capture {'frames':" in why and "vision {'frames':" in why, why
+    assert "capture (at that frame) {'frames':" in why and "vision {'frames':" in why, why
+    assert "nan" not in why.split(";")[0], why
     # Timed from what happened, not from the nominal camera rate: the dropout began at its first dropped
     # frame (a frame period and a host stall after 2.5 s at most), and the last fix is the one the flight log
     # holds at the failsafe (captured before the dropout, by a loaded camera maybe well before).

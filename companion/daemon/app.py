@@ -150,6 +150,8 @@ class Daemon:
         self._started_wall = datetime.now(UTC)
         self._last_cmd: AttitudeThrustCommand | None = None
         self._last_norm = math.nan
+        #: When the last camera frame was handed to the vision pipeline (daemon clock), s.
+        self._last_frame_s = math.nan
         #: When each camera frame was handed to the daemon (by frame sequence number), for the latency split.
         self._delivered: dict[int, float] = {}
         self._last_decision: Decision | None = None
@@ -551,7 +553,7 @@ class Daemon:
                     self.log.error("camera stream ended", error=capture.last_error)
                     await self._stop.wait()
                     return
-                self._delivered[frame.seq] = self.clock.now()
+                self._delivered[frame.seq] = self._last_frame_s = self.clock.now()
                 while len(self._delivered) > 64:  # frames whose fix was refused are never looked up
                     self._delivered.pop(next(iter(self._delivered)))
                 predicted = None
@@ -569,13 +571,13 @@ class Daemon:
 
     def _say_why_no_fix(self, now: float) -> None:
         """Log (and put in the flight log) what the camera path last did: frames read, rejected and why."""
-        delivered = max(self._delivered.values(), default=math.nan)
+        delivered = self._last_frame_s
         counters = self.vision_counters
         rejects = {} if counters is None else {k: v for k, v in asdict(counters).items() if v}
+        capture = asdict(self.capture_stats) if self.capture_stats is not None else "none"
         text = (
             f"camera: last frame handed over {now - delivered:.2f} s ago; "
-            f"capture {asdict(self.capture_stats) if self.capture_stats is not None else 'none'}; "
-            f"vision {rejects}"
+            f"capture (at that frame) {capture}; vision {rejects}"
         )
         self.log.warning("no camera fix", detail=text)
         if self.flight_log is not None:
