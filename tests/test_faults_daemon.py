@@ -437,8 +437,8 @@ def test_that_a_camera_dropout_longer_than_max_fix_age_lands_after_flying_on_pre
     start = next(t for t, e in transitions if e.endswith("at the route's start"))
     dropout = next(t for t, e in transitions if e.startswith("camera fault dropout started"))
     failsafe = next(t for t, e in transitions if "failsafe (no camera fix" in e)
-    # The log says what the camera path was doing: here frames dropped by the injected fault (the capture
-    # counts them), none refused by the vision pipeline.
+    # The log says what the camera path was doing when the fixes stopped: when the last frame was handed
+    # over, and the capture and vision counters.
     why = next(e for _, e in transitions if e.startswith("camera: last frame handed over"))
     assert "capture (at that frame) {'frames':" in why and "vision {'frames':" in why, why
     assert "nan" not in why.split(";")[0], why
