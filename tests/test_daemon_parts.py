@@ -202,18 +202,21 @@ def test_that_a_vehicle_reboot_restarts_the_time_fit() -> None:
     assert model.resets == 1 and abs(model.to_vehicle(10.6) - 0.5) < 1e-9
 
 
+class _FakeLocal(MonotonicClock):
+    """A local monotonic clock that reads ``t``, moved by the test."""
+
+    def __init__(self, t_s: float) -> None:
+        super().__init__()
+        self.t = t_s
+
+    def now(self) -> float:
+        return self.t
+
+
 def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> None:
     from companion.daemon.clock import VehicleClock
 
-    class FakeLocal(MonotonicClock):
-        def __init__(self) -> None:
-            super().__init__()
-            self.t = 1000.0
-
-        def now(self) -> float:
-            return self.t
-
-    local = FakeLocal()
+    local = _FakeLocal(1000.0)
     clock = VehicleClock(local=local)
     t_before = clock.now()
     assert t_before == 1000.0  # no vehicle time yet: local time
@@ -228,7 +231,9 @@ def test_that_the_vehicle_clock_runs_at_the_vehicles_pace_without_jumping() -> N
     assert clock.to_local(clock.now()) == pytest.approx(local.t, abs=1e-6)
 
 
-def _hold_and_step_s(clock: Any, local: Any, vehicle_times: Any, dt_s: float = 0.01) -> tuple[float, float]:
+def _hold_and_step_s(
+    clock: Any, local: _FakeLocal, vehicle_times: Any, dt_s: float = 0.01
+) -> tuple[float, float]:
     """Fly ``clock`` through ``vehicle_times`` (one per 10 ms of local time, None: no message); return the
     longest stretch of local time over which the clock did not advance, and its largest step, s."""
     longest = held = step = 0.0
@@ -252,14 +257,6 @@ def test_that_the_vehicle_clock_follows_the_vehicles_pace_but_never_its_pauses_o
     # clock that jumps ahead (a catch-up under 50 % steal) aged every heartbeat by 3 s at once: link lost.
     from companion.daemon.clock import VehicleClock
 
-    class FakeLocal(MonotonicClock):
-        def __init__(self) -> None:
-            super().__init__()
-            self.t = 47000.0
-
-        def now(self) -> float:
-            return self.t
-
     rng = np.random.default_rng(3)
     cases = {
         "a 1.5 s pause": ([(20.0, 1.5)], []),
@@ -267,7 +264,7 @@ def test_that_the_vehicle_clock_follows_the_vehicles_pace_but_never_its_pauses_o
         "a 3 s jump ahead": ([], [(30.0, 3.0)]),
     }
     for name, (pauses, jumps) in cases.items():
-        local = FakeLocal()
+        local = _FakeLocal(47000.0)
         clock = VehicleClock(local=local)
         times: list[float | None] = []
         v = 5.0

@@ -8,7 +8,6 @@ Skipped without ``COMPANION_PX4_BUILD``; PX4's ports are fixed, so run them in a
 
 from __future__ import annotations
 
-import os
 import signal
 import time
 from collections.abc import Iterator
@@ -18,6 +17,7 @@ from typing import Any
 import pytest
 from daemon_harness import ROOT
 from px4_harness import Px4Rig
+from test_link_acceptance import _signing_key
 from test_px4_sitl import _events, _fly, _why, px4_build  # noqa: F401  (px4_build: the fixture)
 
 from companion.flightlog import read_events
@@ -200,13 +200,6 @@ def test_that_a_3_s_link_blackout_mid_route_on_px4_is_left_to_px4s_failsafe_and_
     assert not requests, "no arm/OFFBOARD request after the link came back"
     # PX4's offboard-loss action (COM_OBL_RC_ACT 0: Position, without sticks a descent) brings it down.
     gcs.wait(lambda g: g.landed_state == ON_GROUND, 60.0, "PX4 to land")
-
-
-def _signing_key(tmp_path: Path) -> Path:
-    key_file = tmp_path / "mavlink.key"
-    key_file.write_text(os.urandom(32).hex())
-    key_file.chmod(0o600)
-    return key_file
 
 
 def test_that_a_keyed_daemon_refuses_px4s_unsigned_messages_says_why_and_never_flies(
