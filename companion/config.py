@@ -441,6 +441,17 @@ class EstimatorInitialConfig(Section, frozen=True):
     disturbance_m_s2: Positive = 0.5
 
 
+class EstimatorCoastConfig(Section, frozen=True):
+    """Flying through a pause of the camera fixes: the disturbance estimate held at its recent mean."""
+
+    #: After this long without an accepted fix, s (0: never coast), the disturbance is pulled to its mean...
+    after_s: NonNegative = 0.25
+    #: ... over the fixes of this long before the pause, s ...
+    average_s: Positive = 1.0
+    #: ... with this standard deviation per axis, m/s^2 (a prior: smaller pulls harder).
+    sigma_m_s2: Positive = 0.05
+
+
 class EstimatorConfig(Section, frozen=True):
     """The extended Kalman filter of eq. 10 (companion.estimation)."""
 
@@ -462,6 +473,7 @@ class EstimatorConfig(Section, frozen=True):
     position_reset_after: Annotated[int, msgspec.Meta(ge=0, le=100)] = 5
     #: Zero-velocity update while PX4 reports the vehicle landed (and we are not taking off), m/s; 0: off.
     zero_velocity_sigma_m_s: NonNegative = 0.05
+    coast: EstimatorCoastConfig = EstimatorCoastConfig()
     #: How old a measurement may be and still be applied at its own time, s.
     history_s: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.3
     #: Longest single prediction step, s.
@@ -822,6 +834,9 @@ def flight_params(config: Config) -> FlightParams:
         lift_off_height_m=ex.lift_off_height_m,
         hte_min_height_m=config.control.hover_thrust_estimator.min_height_m,
         zero_velocity_sigma_m_s=config.estimator.zero_velocity_sigma_m_s,
+        coast_after_s=config.estimator.coast.after_s,
+        coast_average_s=config.estimator.coast.average_s,
+        coast_sigma_m_s2=config.estimator.coast.sigma_m_s2,
     )
 
 

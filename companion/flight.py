@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +35,7 @@ import numpy.typing as npt
 from companion import frames
 from companion.control.command import AttitudeThrustCommand, ControlLaw
 from companion.control.thrust import HoverThrustEstimate, HoverThrustEstimator, ThrustMap, motion_noise_scale
-from companion.estimation import EkfSettings, EstimatorHealth, ExtendedKalmanFilter
+from companion.estimation import DIST, EkfSettings, EstimatorHealth, ExtendedKalmanFilter
 from companion.executive import (
     MODE_OFFBOARD,
     Command,
@@ -97,6 +98,11 @@ class FlightParams:
     hte_min_height_m: float = 0.5
     #: Zero-velocity update noise while landed, m/s per axis (0: no zero-velocity updates).
     zero_velocity_sigma_m_s: float = 0.05
+    #: Coasting: once no camera fix has been accepted for this long, s (0: never), the disturbance estimate
+    #: is pulled (``coast_sigma_m_s2``, per axis) to its mean over the ``coast_average_s`` before the pause.
+    coast_after_s: float = 0.25
+    coast_average_s: float = 1.0
+    coast_sigma_m_s2: float = 0.05
 
 
 #: A gap between two ticks longer than this is a stall of the loop (not of the autopilot), s.
@@ -177,6 +183,12 @@ class FlightCore:
         #: The estimate's height where the vehicle last stood on the ground, m.
         self._ground_z_m: float | None = None
         self._last_zero_velocity_s = -math.inf
+        #: (fix time, disturbance estimate just after it) of recent accepted fixes: the coasting mean's data.
+        self._disturbance_seen: deque[tuple[float, FloatArray]] = deque()
+        #: The newest accepted fix's time when the disturbance last coasted (once per pause).
+        self._coasted_after_fix_s = -math.inf
+        #: How many pauses of the fixes the disturbance has coasted through.
+        self.coasts = 0
 
     # --- the tick ------------------------------------------------------------------------------------
 
@@ -248,6 +260,7 @@ class FlightCore:
             ekf = self.ekf = None
         if ekf is None:
             ekf = self.ekf = self._start_filter(fixes, notes)
+            self._disturbance_seen.clear()
             if ekf is None:
                 return None
             fixes = []
@@ -264,12 +277,37 @@ class FlightCore:
         if ekf.position_resets != self.position_resets_seen:
             self.position_resets_seen = ekf.position_resets
             notes.append("estimator re-locked onto the camera: fixes agreed on a line the prediction missed")
+        self._coast_disturbance(t, ekf, bool(fixes))
         if self._zero_velocity(inp.autopilot) and t - self._last_zero_velocity_s >= ZERO_VELOCITY_PERIOD_S:
             sigma = self.params.zero_velocity_sigma_m_s
             ekf.update_velocity(t, np.zeros(3), np.eye(3) * sigma**2)
             self._last_zero_velocity_s = t
         ekf.predict(t)
         return ekf.state()
+
+    def _coast_disturbance(self, t: float, ekf: ExtendedKalmanFilter, fused_fixes: bool) -> None:
+        """Record the disturbance after fixes; once they pause, pull it to its recent mean (once per pause).
+
+        With a disturbance noise high enough to follow PX4's own tilt error (configs/sitl.yaml), the estimate
+        also follows each fix's noise: +-0.4 m/s^2 from fix to fix on SIH. Flown on for a 2 s camera dropout,
+        the last fix's value drifted the estimate 0.56-0.62 m; its mean over the second before is the better
+        prediction of the push that goes on while nothing is seen.
+        """
+        after = self.params.coast_after_s
+        if after <= 0.0 or ekf.n <= N_STATE:
+            return
+        last_fix = ekf.last_fix_t_s
+        seen = self._disturbance_seen
+        if fused_fixes and (not seen or last_fix > seen[-1][0]):
+            seen.append((last_fix, ekf.x[DIST]))
+            while seen and seen[0][0] < last_fix - self.params.coast_average_s:
+                seen.popleft()
+        if t - last_fix < after or self._coasted_after_fix_s == last_fix or not seen:
+            return
+        self._coasted_after_fix_s = last_fix
+        mean = np.mean([w for _, w in seen], axis=0)
+        ekf.update_disturbance(t, mean, np.eye(3) * self.params.coast_sigma_m_s2**2)
+        self.coasts += 1
 
     def _autopilot_silent(self, t: float) -> bool:
         """Return whether the autopilot's telemetry (attitude and IMU alike) stopped 0.8 x
@@ -382,6 +420,7 @@ class FlightCore:
                 self._airborne = True
                 if self.ekf is not None:
                     self.ekf.reset_disturbance(self.params.disturbance_sigma_m_s2)
+                    self._disturbance_seen.clear()
                 notes.append("lift-off: disturbance estimate restarted")
         elif ap.landed and not self._was_landed:
             self._airborne = False

@@ -98,6 +98,10 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
                               #   attitude covariance opened (setpoints lost on the link make the model lose the vehicle); 0: never
   position_reset_after: 5     # after this many camera fixes in a row refused by the gate that agree on a constant-velocity line,
                               #   restart position and velocity from that line (the prediction missed real motion); 0: never
+  coast:                      # a pause of the camera fixes (a dropout): fly on the disturbance's recent mean, not its last value
+    after_s: 0.25             # once no fix has been accepted for this long, s (0: never)
+    average_s: 1.0            # the mean over the fixes of this long before the pause, s
+    sigma_m_s2: 0.05          # fused as a prior with this standard deviation per axis, m/s^2
   zero_velocity_sigma_m_s: 0.05  # zero-velocity update while PX4 reports the vehicle landed and we are not taking off, m/s; 0: off
   history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
   max_predict_step_s: 0.02    # longest single prediction step, s

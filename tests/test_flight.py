@@ -147,3 +147,44 @@ def test_that_the_velocity_is_held_at_zero_while_landed_and_not_taking_off() -> 
         peaks[sigma] = max(speeds)
     assert peaks[0.05] < 0.05 < peaks[0.0], peaks  # without it the fixes' noise reads as motion
     assert math.isfinite(peaks[0.0])
+
+
+#: Moments of route A (26.4 s long) for the 2 s camera dropout, s after its start: straights and turns.
+DROPOUT_MOMENTS_S = (4.0, 8.0, 12.0, 16.0, 20.0)
+
+
+def _dropout(args: tuple[float, float]) -> tuple[float, float]:
+    """Return (estimate drift, tracking error) maxima, m, over a 2 s camera dropout at ``start_s`` into route
+    A on sih-quad, flown with configs/sitl.yaml and the coasting rule after ``coast_after_s`` (0: off)."""
+    start_s, coast_after_s = args
+    r = fly(
+        "sih-quad",
+        ROOT / "configs" / "missions" / "route-a.yaml",
+        seed=1,
+        config_path=SITL_CONFIG,
+        overrides=[f"estimator.coast.after_s={coast_after_s}"],
+        timing=replace(_timing(1), stall_probability=0.0, dropouts=((start_s, 2.0),)),
+        timeout_s=19.0 + start_s,  # the route starts ~16 s in: stop 0.5 s after the gap
+    )
+    tr = r.trace
+    t = tr["t"]
+    route_start = float(t[np.argmax(tr["state"] == FlightState.ROUTE.value)])
+    gap = (t >= route_start + start_s) & (t <= route_start + start_s + 2.5)
+    assert gap.any() and np.all(tr["state"][gap] == FlightState.ROUTE.value), r.outcome
+    drift = np.linalg.norm(tr["est"][gap] - tr["true"][gap], axis=1)
+    track = np.linalg.norm(tr["true"][gap] - tr["ref"][gap], axis=1)
+    return float(np.max(drift)), float(np.max(track))
+
+
+@pytest.mark.slow
+def test_that_a_2_s_camera_dropout_on_the_px4_like_vehicle_coasts_on_the_disturbances_recent_mean() -> None:
+    # Real PX4 (EKF2's tilt error, which sih-quad flies; configs/sitl.yaml's fast disturbance states): the
+    # 2 s dropout 8 s into route A drifted 0.56 / 0.62 m when the prediction flew on the last fix's noisy
+    # disturbance. Searched over the route's moments, the worst must stay under what the tilt error's own
+    # wander allows (0.9 deg, 3 s: ~0.1-0.15 m per 2 s at one sigma).
+    # 20 such dropouts (these 5 moments x seeds 1-4): drift median 382 mm, max 753 mm flown on the last
+    # value; coasting on the mean of the last 1 s of fixes, median 275 mm, max 360 mm (this seed: 502 / 350).
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(_dropout, [(s, 0.25) for s in DROPOUT_MOMENTS_S]))
+    drifts = {s: round(d, 3) for s, (d, _) in zip(DROPOUT_MOMENTS_S, results, strict=True)}
+    assert max(drifts.values()) < 0.45, f"estimate drift (m) per dropout moment (s into the route): {drifts}"

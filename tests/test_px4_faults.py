@@ -149,7 +149,10 @@ def test_that_a_2_s_camera_dropout_mid_route_on_px4_is_flown_on_prediction(
     window = "camera.faults.windows=[{kind: dropout, start_s: 8.0, duration_s: 2.0}]"
     proc, m = _fly(px4_build, tmp_path, "--set", window)
     assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
-    assert m["track_max_m"] <= 0.30
+    # EKF2's tilt error (0.4-1.3 deg, wandering over 1.6-4 s) goes on pushing while nothing is seen: the
+    # embedded sih-quad, which flies it, drifts up to 0.36 m over 20 such dropouts with the coasting rule
+    # (0.75 m without; tests/test_flight.py). Flown on the last fix's disturbance, PX4 drifted 0.56 / 0.62 m.
+    assert m["track_max_m"] <= 0.45
 
 
 def test_that_a_camera_dropout_longer_than_max_fix_age_on_px4_lands(

@@ -226,6 +226,7 @@ class Sensor(enum.Enum):
     POSITION = "position"
     ATTITUDE = "attitude"
     VELOCITY = "velocity"
+    DISTURBANCE = "disturbance"
 
 
 @dataclass(slots=True)
@@ -341,10 +342,14 @@ class ExtendedKalmanFilter:
         self._H_position = position_jacobian(n)
         self._H_velocity = np.zeros((3, n))
         self._H_velocity[:, VEL] = np.eye(3)
+        self._H_disturbance = np.zeros((3, n))
+        if n == N_STATE_DISTURBANCE:
+            self._H_disturbance[:, DIST] = np.eye(3)
         # Per sensor (attributes rather than a dict keyed by the enum: Enum.__hash__ is Python code).
         self._position = _SensorStats(gate_threshold(settings.gate_sigma, 3))
         self._attitude = _SensorStats(gate_threshold(settings.gate_sigma, 6))
         self._velocity = _SensorStats(gate_threshold(settings.gate_sigma, 3))
+        self._disturbance = _SensorStats(math.inf)  # our own prior, never gated
         self.non_finite_inputs = 0
         self.non_finite_measurements = 0
         self.replays = 0
@@ -526,6 +531,24 @@ class ExtendedKalmanFilter:
         R = np.array(R_m2_s2, dtype=np.float64)
         return self._measure(Sensor.VELOCITY, self._velocity, t_meas_s, z, R)
 
+    def update_disturbance(self, t_s: float, w_m_s2: npt.ArrayLike, R_m2_s4: npt.ArrayLike) -> Outcome:
+        """Fuse a prior on the disturbance states (ENU, m/s^2) at t_s, covariance R (3x3), ungated.
+
+        The flight core's coasting rule: when the camera fixes pause, the disturbance is pulled to its mean
+        over the last second of fixes instead of flying on the last fix's value, which at a high disturbance
+        noise follows every fix's noise (see FlightParams.coast_after_s). Refused without disturbance states.
+        """
+        if self.n != N_STATE_DISTURBANCE:
+            return Outcome.REJECTED_NON_FINITE
+        z = np.array(w_m_s2, dtype=np.float64)
+        R = np.array(R_m2_s4, dtype=np.float64)
+        return self._measure(Sensor.DISTURBANCE, self._disturbance, t_s, z, R)
+
+    @property
+    def last_fix_t_s(self) -> float:
+        """Return the validity time of the newest camera fix the filter accepted, s (-inf: none yet)."""
+        return self._position.last_accepted_t_s
+
     def update_attitude(
         self, t_meas_s: float, euler_rad: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, R: npt.ArrayLike
     ) -> Outcome:
@@ -679,6 +702,10 @@ class ExtendedKalmanFilter:
             H, gate = self._H_velocity, self._velocity.gate
             y = meas.z - x[VEL]
             K, nis = gain_and_nis_direct(P, VEL, meas.R, y)
+        elif meas.sensor is Sensor.DISTURBANCE:
+            H, gate = self._H_disturbance, math.inf
+            y = meas.z - x[DIST]
+            K, nis = gain_and_nis_direct(P, DIST, meas.R, y)
         else:
             if meas.reset:
                 P = self._opened_attitude(P)

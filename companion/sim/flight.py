@@ -67,6 +67,8 @@ class PipelineTiming:
     #: Autopilot -> companion and companion -> autopilot wire delay, s (uniform range).
     downlink_delay_s: tuple[float, float] = (0.0005, 0.004)
     uplink_delay_s: tuple[float, float] = (0.0005, 0.004)
+    #: Camera dropouts: (start, duration) in s after the route starts; frames captured inside are lost.
+    dropouts: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass
@@ -77,8 +79,8 @@ class FlightSimResult:
     completed: bool
     outcome: str
     events: list[tuple[float, str]]
-    #: Per tick (numpy arrays): t, state, setpoint kind, true and estimated position (ENU), commanded
-    #: roll/pitch, hover-thrust estimate, whether the core judged the vehicle airborne.
+    #: Per tick (numpy arrays): t, state, setpoint kind, true, estimated and reference position (ENU),
+    #: commanded roll/pitch, hover-thrust estimate, whether the core judged the vehicle airborne.
     trace: dict[str, Any] = field(default_factory=dict)
 
     def first(self, text: str) -> float | None:
@@ -100,12 +102,20 @@ class _Camera:
         self.seq = 0
         self.cam = np.asarray(timing.camera_position_m, dtype=np.float64)
 
+        #: When the route started (the dropouts' origin), s; inf until it has.
+        self.route_start_s = math.inf
+
+    def _dropped(self, t_s: float) -> bool:
+        return any(0.0 <= t_s - self.route_start_s - a < d for a, d in self.timing.dropouts)
+
     def sample(self, t_s: float, p_true_enu: FloatArray) -> tuple[float, PositionFix] | None:
-        """Return (arrival time, fix) when a frame is due at t_s."""
+        """Return (arrival time, fix) when a frame is due at t_s (None too when the frame is dropped)."""
         if t_s + 1e-9 < self.next_s:
             return None
         self.next_s += self.period_s
         self.seq += 1
+        if self._dropped(t_s):
+            return None
         tm = self.timing
         d = float(np.linalg.norm(p_true_enu - self.cam))
         sigmas = np.array([tm.lateral_sigma_per_m * d] * 2 + [tm.range_sigma_per_m2 * d * d])
@@ -221,7 +231,7 @@ class FlightSim:
         started = False
         reached = False
         trace: dict[str, list[Any]] = {
-            k: [] for k in ("t", "state", "kind", "true", "est", "cmd", "hover", "airborne")
+            k: [] for k in ("t", "state", "kind", "true", "est", "ref", "cmd", "hover", "airborne")
         }
         k = 0
         t_prev = -math.inf
@@ -271,12 +281,15 @@ class FlightSim:
             trace["kind"].append(out.kind.value)
             trace["true"].append(self._true_position_enu())
             trace["est"].append(out.state.position_m if out.state is not None else np.full(3, np.nan))
+            trace["ref"].append(out.reference.position_m if out.reference is not None else np.full(3, np.nan))
             trace["cmd"].append(
                 (out.command.roll_rad, out.command.pitch_rad) if out.command is not None else (math.nan,) * 2
             )
             trace["hover"].append(self.core.hover.hover_thrust)
             trace["airborne"].append(self.core.airborne)
             if state is FlightState.ROUTE:
+                if not reached:
+                    self.camera.route_start_s = t
                 reached = True
                 if stop_at_route:
                     break
