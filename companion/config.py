@@ -311,6 +311,9 @@ class LinkFaultsConfig(Section, frozen=True):
     #: Loss bursts: they start at this mean rate (Poisson), each loses every packet for ``burst_ms``.
     burst_per_s: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 0.0
     burst_ms: Annotated[float, msgspec.Meta(ge=0.0, le=60000.0)] = 200.0
+    #: Bursts start exactly every 1 / burst_per_s instead (start to start): a fade is sure to catch each
+    #: second of the flight, its worst moments included.
+    burst_regular: bool = False
     #: Every packet is delayed by delay_ms plus a uniform random 0..jitter_ms (reorders when jitter > gap).
     delay_ms: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 0.0
     jitter_ms: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 0.0

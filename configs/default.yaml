@@ -218,6 +218,7 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
     loss: 0.0                 # probability that a packet is lost
     burst_per_s: 0.0          # loss bursts start at this mean rate, 1/s (Poisson) ...
     burst_ms: 200.0           # ... and lose every packet for this long, ms
+    burst_regular: false      # true: bursts start exactly every 1 / burst_per_s s instead (start to start)
     delay_ms: 0.0             # every packet is delayed by delay_ms plus a uniform random 0..jitter_ms, ms
     jitter_ms: 0.0
     duplicate: 0.0            # probability that a packet is delivered twice

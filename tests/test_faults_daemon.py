@@ -116,14 +116,18 @@ def test_that_the_route_is_flown_within_5_cm_rms_with_10_percent_loss_and_20_ms_
 def test_that_loss_bursts_keep_the_estimate_and_the_route_flown_within_the_geofence_margin(
     make_rig: Any,
 ) -> None:
-    # 200 ms radio fades, one every 5 s on average in each direction. A fade on the uplink is invisible to
-    # the daemon: PX4 holds the last setpoint it got while the filter propagates the commands it sent, and
-    # the autopilot's attitude is refused by the gate until the filter re-locks onto it
+    # 200 ms radio fades, one starting every 0.77 s in each direction: every second of the flight has one,
+    # so its worst moments (the corner, the ramps) are caught, not left to the luck of a Poisson draw (one
+    # every 5 s on average put 2 fades on the route, and the old corners passed). Not every 1.0 s: locked to
+    # the 1 Hz heartbeat's phase, such fades can swallow every heartbeat (seen: "link lost" 4 times on the
+    # ground); 0.77 s slides 0.23 s past it each beat, so no two in a row are lost. A fade on the uplink is
+    # invisible to the daemon: PX4 holds the last setpoint it got while the filter propagates the commands it
+    # sent, and the autopilot's attitude is refused by the gate until the filter re-locks onto it
     # (estimator.attitude_reset_after). The commands must never be so far from what the vehicle does that
     # holding one for a fade throws it off: with the shipped missions' jerk-limited corners and ramps a
     # 200 ms fade at the worst moment moves the vehicle ~0.08 m in lockstep (README "Uplink fades"), so the
     # route is flown to its end, its worst error well inside the geofence's 0.5 m margin.
-    faults = {"enabled": True, "seed": 8, "burst_per_s": 0.2, "burst_ms": 200.0}
+    faults = {"enabled": True, "seed": 8, "burst_per_s": 1.3, "burst_ms": 200.0, "burst_regular": True}
     rig = make_rig(link={"faults": faults})
     rig.poll(lambda s: s["state"] in ("ready", "done"), 40.0, "the daemon to be ready")
     assert rig.request({"cmd": "mission.upload", "text": SHORT_HOP.read_text(), "name": SHORT_HOP.name})["ok"]
@@ -152,12 +156,14 @@ def test_that_loss_bursts_keep_the_estimate_and_the_route_flown_within_the_geofe
     # Bounds: DESIGN's real-time bars without faults are RMS 30 mm, max 80 mm; a worst-moment fade adds
     # ~0.08 m (lockstep) and a host stall of ~0.1 s on top of it is a longer fade. 0.2 m keeps 0.3 m of the
     # 0.5 m geofence margin; a fade that throws the vehicle off (as 13.8 m/s^3 corners did) costs metres.
-    assert metrics["track_rms_m"] <= 0.04 and _rms(errors) <= 0.04
+    # (RMS 50 mm, as for 10 % loss: the fades take 26 % of every second; 17-36 mm in 3 runs, busy core.)
+    assert metrics["track_rms_m"] <= 0.05 and _rms(errors) <= 0.05
     assert metrics["track_max_m"] <= 0.2
     health = status["estimator"]["health"]
     route_bursts = (
         after_route["link"]["counters"]["fault_tx_bursts"] - on_route["link"]["counters"]["fault_tx_bursts"]
     )
+    assert route_bursts >= 8, route_bursts  # 1.3 a second on a route of 7.8 s (status is polled at ~5 Hz)
     print(
         f"bursts: {outcome}; {route_bursts} uplink fades began on the route; estimate error p95 "
         f"{np.percentile(est_err, 95) * 1000:.1f} mm, route RMS {metrics['track_rms_m'] * 1000:.1f} mm, "

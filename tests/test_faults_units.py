@@ -61,6 +61,15 @@ def test_that_a_burst_loses_every_packet_for_its_duration() -> None:
     assert all(99 <= r <= 101 for r in runs), sorted(set(runs))  # 100 ms at 1 ms spacing
 
 
+def test_that_regular_bursts_start_exactly_one_period_apart() -> None:
+    config = LinkFaultsConfig(enabled=True, burst_per_s=2.0, burst_ms=100.0, burst_regular=True)
+    model = FaultModel(config, seed=1)
+    lost = [not model.fate(k * 0.001, b"x" * 20).copies for k in range(10_000)]  # 10 s at 1 kHz
+    starts = [k for k in range(1, len(lost)) if lost[k] and not lost[k - 1]]
+    assert starts == list(range(500, 10_000, 500)) and model.counters.bursts == len(starts)
+    assert sum(lost) == 100 * len(starts)  # each 100 ms, at 1 ms spacing
+
+
 def test_that_delays_stay_within_delay_plus_jitter_and_duplicates_and_reorders_happen_at_their_rates() -> (
     None
 ):

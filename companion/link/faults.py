@@ -9,8 +9,8 @@ the production code. It is off unless ``link.faults.enabled``; then the link bui
 
 The model of one direction, per packet, in this order (netem's vocabulary):
 
-* loss bursts: bursts start as a Poisson process (``burst_per_s``), each loses every packet for
-  ``burst_ms`` (a radio fade, a Wi-Fi roam);
+* loss bursts: bursts start as a Poisson process (``burst_per_s``), or exactly every 1 / ``burst_per_s``
+  (``burst_regular``), each loses every packet for ``burst_ms`` (a radio fade, a Wi-Fi roam);
 * independent loss with probability ``loss``;
 * corruption: with probability ``corrupt``, ``corrupt_bytes`` random bytes get a random non-zero XOR
   (the codec's CRC must catch it);
@@ -80,13 +80,21 @@ class FaultModel:
         if c.burst_per_s <= 0.0 or c.burst_ms <= 0.0:
             return False
         if self._next_burst_s is None:
-            self._next_burst_s = now_s + float(self.rng.exponential(1.0 / c.burst_per_s))
+            self._next_burst_s = now_s + self._gap_s()
         while now_s >= self._next_burst_s:
-            self._burst_until_s = self._next_burst_s + c.burst_ms / 1000.0
+            start = self._next_burst_s
+            self._burst_until_s = start + c.burst_ms / 1000.0
             self.counters.bursts += 1
-            # The next burst starts after this one has ended.
-            self._next_burst_s = self._burst_until_s + float(self.rng.exponential(1.0 / c.burst_per_s))
+            if c.burst_regular:
+                self._next_burst_s = max(start + 1.0 / c.burst_per_s, self._burst_until_s)
+            else:  # the next burst starts after this one has ended
+                self._next_burst_s = self._burst_until_s + self._gap_s()
         return now_s < self._burst_until_s
+
+    def _gap_s(self) -> float:
+        """Return the time to the next burst's start: one period when regular, else exponential."""
+        c = self.config
+        return 1.0 / c.burst_per_s if c.burst_regular else float(self.rng.exponential(1.0 / c.burst_per_s))
 
     def _corrupted(self, data: bytes) -> bytes:
         buf = bytearray(data)
