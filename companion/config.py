@@ -369,6 +369,7 @@ class LinkConfig(Section, frozen=True):
     target_system: Annotated[int, msgspec.Meta(ge=0, le=255)] = 1
     target_component: Annotated[int, msgspec.Meta(ge=0, le=255)] = 1
     heartbeat_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    #: Nothing from the autopilot (no heartbeat, no telemetry) for this long: the link is lost, s.
     link_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 3.0
     command_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     command_retries: Annotated[int, msgspec.Meta(ge=0, le=10)] = 3

@@ -165,7 +165,7 @@ link:                         # the MAVLink link to PX4 (PX4's NED/FRD exists on
   target_system: 1            # the autopilot's system id (0: take it from its first heartbeat)
   target_component: 1         # the autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1)
   heartbeat_hz: 1.0           # companion HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER) rate, Hz
-  link_timeout_s: 3.0         # no autopilot heartbeat for this long -> link lost, s
+  link_timeout_s: 3.0         # nothing from the autopilot (no heartbeat, no telemetry) for this long -> link lost, s
   command_timeout_s: 0.5      # COMMAND_LONG: wait this long for COMMAND_ACK before re-sending, s
   command_retries: 3          # COMMAND_LONG: re-sends before giving up (result TIMEOUT)
   attitude_message: ATTITUDE  # ATTITUDE | ATTITUDE_QUATERNION: which stream feeds the estimator

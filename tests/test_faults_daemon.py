@@ -355,8 +355,11 @@ def test_that_camera_dropout_freeze_decoys_and_a_cut_marker_are_flown_through_on
     span_s = status["t_s"] - on_route["t_s"]
     delivered = status["camera_faults"]["frames"] - on_route["camera_faults"]["frames"]
     fps = delivered / span_s
-    fresh_s = 2.0 / fps + 0.05  # a fix is at most two frame periods and the detection old
-    report: list[str] = [f"camera {fps:.1f} fps"]
+    # A fix is at most two frame periods and its capture -> use latency old: the latency as this flight
+    # measured it (its median; 50 ms was assumed, and a busy second core made it more: p90 age 159 ms).
+    latency_s = float(np.nanmedian(np.asarray(cols["latency_ms"], dtype=np.float64))) / 1000.0
+    fresh_s = 2.0 / fps + latency_s
+    report: list[str] = [f"camera {fps:.1f} fps, capture -> use {latency_s * 1000:.0f} ms"]
 
     def window(t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = _window_rows(cols, t0, t1)

@@ -63,6 +63,23 @@ async def test_that_after_a_stall_the_first_turn_of_the_loop_delivers_the_newest
             await task
 
 
+def test_that_lost_heartbeats_are_no_lost_link_while_the_telemetry_streams() -> None:
+    # 10 % loss: two heartbeats lost in a row and a little jitter on the third made 3 s without one, while
+    # the attitude streamed at 50 Hz ("link lost" at take-off in the 10 % loss flight, busy second core).
+    from companion.link.telemetry import HeartbeatState
+
+    hb = HeartbeatState()
+    beat = dialect.MAVLink_heartbeat_message(2, 12, 1, 0x040000, 3, 3)
+    hb.on_heartbeat(beat, 0.0)
+    for k in range(1, 201):  # 4 s of 50 Hz attitude, no heartbeat
+        hb.last_traffic_s = 0.02 * k
+        assert not hb.check_timeout(0.02 * k, 3.0), 0.02 * k
+    assert hb.connected
+    # Then nothing at all: lost one timeout after the last message, as without telemetry.
+    lost_at = next(4.0 + 0.02 * k for k in range(1, 400) if hb.check_timeout(4.0 + 0.02 * k, 3.0))
+    assert 7.0 < lost_at <= 7.02 + 1e-9 and not hb.connected
+
+
 def test_that_a_stall_of_our_own_is_not_taken_for_a_lost_link_before_the_queued_heartbeats_are_read() -> None:
     # A 2.4 s host freeze 0.9 s after PX4's last 1 Hz heartbeat: 3.3 s > link_timeout_s (3 s) when the
     # housekeeping woke, with the heartbeats of the freeze still unread in the socket (a sih-quad flight

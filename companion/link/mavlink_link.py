@@ -224,6 +224,7 @@ class MavlinkLink:
             return
         if self._target_system and src_system != self._target_system:
             return
+        self._hb.last_traffic_s = now
         if name == "ATTITUDE" and self.time_observer is not None:
             self.time_observer(msg.time_boot_ms * 1e-3)
         if name == "ATTITUDE":

@@ -277,6 +277,8 @@ class HeartbeatState:
     extra: dict[str, int] = field(default_factory=dict)
     last_check_s: float = -math.inf
     grace_until_s: float = -math.inf
+    #: When anything else last arrived from the autopilot (its telemetry): a sign of life too.
+    last_traffic_s: float = -math.inf
 
     def on_heartbeat(self, msg: MavlinkMessage, now_s: float) -> None:
         """Update from an autopilot HEARTBEAT received at now_s."""
@@ -289,14 +291,19 @@ class HeartbeatState:
         self.connected = True
 
     def check_timeout(self, now_s: float, timeout_s: float) -> bool:
-        """Mark the link lost if no heartbeat for ``timeout_s``; return True when it was just lost.
+        """Mark the link lost if nothing came from the autopilot for ``timeout_s`` (no heartbeat, no
+        telemetry); return True when it was just lost.
 
-        Called every few tens of ms; right after a stall of our own (CHECK_STALL_S between two calls) the
-        loss is judged only STALL_GRACE_S later: what arrived meanwhile is read first."""
+        Telemetry counts: at 3 s and 1 Hz two heartbeats lost in a row (1 % of beats at 10 % loss) and a
+        little jitter on the third made a "link lost" while the attitude streamed at 50 Hz. MAVLink's
+        heartbeat protocol judges a link by the messages expected of it; the connection itself still takes
+        a heartbeat. Called every few tens of ms; right after a stall of our own (CHECK_STALL_S between two
+        calls) the loss is judged only STALL_GRACE_S later: what arrived meanwhile is read first."""
         if now_s - self.last_check_s > CHECK_STALL_S:
             self.grace_until_s = now_s + STALL_GRACE_S
         self.last_check_s = now_s
-        if self.connected and now_s >= self.grace_until_s and now_s - self.last_heartbeat_s > timeout_s:
+        last_s = max(self.last_heartbeat_s, self.last_traffic_s)
+        if self.connected and now_s >= self.grace_until_s and now_s - last_s > timeout_s:
             self.connected = False
             self.link_losses += 1
             return True
