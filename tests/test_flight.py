@@ -179,9 +179,9 @@ def _dropout(args: tuple[float, float]) -> tuple[float, float]:
 @pytest.mark.slow
 def test_that_a_2_s_camera_dropout_on_the_px4_like_vehicle_coasts_on_the_disturbances_recent_mean() -> None:
     # Real PX4 (EKF2's tilt error, which sih-quad flies; configs/sitl.yaml's fast disturbance states): the
-    # 2 s dropout 8 s into route A drifted 0.56 / 0.62 m when the prediction flew on the last fix's noisy
-    # disturbance. Searched over the route's moments, the worst must stay under what the tilt error's own
-    # wander allows (0.9 deg, 3 s: ~0.1-0.15 m per 2 s at one sigma).
+    # 2 s dropout 8 s into route A cost 0.56 / 0.62 m of tracking when the prediction flew on the last
+    # fix's noisy disturbance. Searched over the route's moments, the worst must stay under what the tilt
+    # error's own wander allows (0.9 deg, 3 s: ~0.1-0.15 m per 2 s at one sigma).
     # 20 such dropouts (these 5 moments x seeds 1-4): drift median 382 mm, max 753 mm flown on the last
     # value; coasting on the mean of the last 1 s of fixes, median 275 mm, max 360 mm (this seed: 502 / 350).
     with ProcessPoolExecutor(max_workers=2) as pool:

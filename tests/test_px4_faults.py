@@ -151,7 +151,8 @@ def test_that_a_2_s_camera_dropout_mid_route_on_px4_is_flown_on_prediction(
     assert proc.returncode == 0 and m.get("completed") is True, _why(proc, tmp_path)
     # EKF2's tilt error (0.4-1.3 deg, wandering over 1.6-4 s) goes on pushing while nothing is seen: the
     # embedded sih-quad, which flies it, drifts up to 0.36 m over 20 such dropouts with the coasting rule
-    # (0.75 m without; tests/test_flight.py). Flown on the last fix's disturbance, PX4 drifted 0.56 / 0.62 m.
+    # (0.75 m without; tests/test_flight.py). Flown on the last fix's disturbance, PX4's tracking max was
+    # 0.56 / 0.62 m (the estimate 0.47 / 0.53 m off in the gap); with the rule 0.19-0.33 m in 3 runs.
     assert m["track_max_m"] <= 0.45
 
 
