@@ -187,8 +187,6 @@ class FlightCore:
         self._disturbance_seen: deque[tuple[float, FloatArray]] = deque()
         #: The newest accepted fix's time when the disturbance last coasted (once per pause).
         self._coasted_after_fix_s = -math.inf
-        #: How many pauses of the fixes the disturbance has coasted through.
-        self.coasts = 0
 
     # --- the tick ------------------------------------------------------------------------------------
 
@@ -307,7 +305,6 @@ class FlightCore:
         self._coasted_after_fix_s = last_fix
         mean = np.mean([w for _, w in seen], axis=0)
         ekf.update_disturbance(t, mean, np.eye(3) * self.params.coast_sigma_m_s2**2)
-        self.coasts += 1
 
     def _autopilot_silent(self, t: float) -> bool:
         """Return whether the autopilot's telemetry (attitude and IMU alike) stopped 0.8 x
