@@ -228,6 +228,32 @@ def test_that_the_daemons_ipc_camera_waits_for_its_process_and_for_it_again_afte
     assert not reader.is_alive()
 
 
+def test_that_closing_the_ipc_camera_while_it_waits_for_its_process_ends_the_stream_without_an_error(
+    tmp_path: Path,
+) -> None:
+    import time
+
+    from companion.vision.ipc import IpcFrameSource
+
+    source = open_source(load_config(overrides=[f"camera.socket={tmp_path / 'none.sock'}"]), FakeClock())
+    assert isinstance(source, IpcFrameSource)
+    ended: list[object] = []
+    errors: list[BaseException] = []
+
+    def read() -> None:
+        try:
+            ended.append(source.read())
+        except BaseException as exc:  # the assertion below names it
+            errors.append(exc)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    time.sleep(0.2)  # the reader is inside the wait for a camera process
+    source.close()
+    reader.join(2.0)
+    assert not reader.is_alive() and errors == [] and ended == [None]
+
+
 def test_that_picamera2_is_an_optional_import() -> None:
     try:
         import picamera2  # noqa: F401

@@ -149,7 +149,8 @@ class IpcFrameSource:
         self.frames = 0
         self.bytes_in = 0
 
-    def _connect(self) -> socket.socket:
+    def _connect(self) -> socket.socket | None:
+        """Return a connected socket, or None once this source is closed while it waits for one."""
         deadline = math.inf if self._timeout_s is None else time.monotonic() + self._timeout_s
         last_error = ""
         while not self._closed:
@@ -169,7 +170,7 @@ class IpcFrameSource:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             self.connections += 1
             return sock
-        raise VisionError("camera ipc: closed")
+        return None  # closed while waiting for the camera process: the stream ends, it does not fail
 
     def _read_exactly(self, sock: socket.socket, n: int) -> bytearray | None:
         buf = bytearray(n)
@@ -202,6 +203,8 @@ class IpcFrameSource:
         if self._sock is None:
             self._sock = self._connect()
         sock = self._sock
+        if sock is None:
+            return None
         try:
             head = self._read_exactly(sock, HEADER_LEN)
             if head is None:
