@@ -117,3 +117,54 @@ def test_that_random_garbage_images_never_raise() -> None:
         c.bad_frame + c.wrong_size + c.no_marker + c.unknown_id + c.at_border + c.pose_failed + c.cv_error
     )
     assert c.frames == 20 and rejects + c.fixes == 20
+
+
+def _drifting_frames(n: int, *overrides: str) -> list[tuple[Frame, np.ndarray]]:
+    """Return n frames (20 fps) of the marker 2 m below the camera drifting 10 mm east and 5 mm north a
+    frame, each with its true attitude."""
+    camera = SyntheticCamera.from_config(external_config(*overrides, noise=2.0, blur=0.5))
+    base, q = pose_at_range(np.random.default_rng(3), 2.0, tilt_deg=5.0, spread=0.0)
+    out = []
+    for k in range(n):
+        position = base + np.array([-0.2 + 0.01 * k, -0.1 + 0.005 * k, 0.0])
+        out.append((Frame(0.05 * k, k, camera.render(0.05 * k, position, q).image), q))
+    return out
+
+
+def test_that_the_window_search_gives_the_whole_frames_fixes_and_is_used_between_full_searches() -> None:
+    frames = _drifting_frames(40)
+    windowed = VisionPipeline.from_config(external_config())
+    whole = VisionPipeline.from_config(external_config("vision.detector.roi=false"))
+    for frame, q in frames:
+        a, b = windowed.process(frame, q), whole.process(frame, q)
+        assert a is not None and b is not None
+        # The same corners (the window is searched with the frame's smallest marker): the same fix.
+        np.testing.assert_allclose(a.position_m, b.position_m, atol=1e-6)
+    # Every 10th frame is a whole-frame search (the first one too): 4 of 40; the rest are windows.
+    assert windowed.counters.window_searches == 36
+    assert whole.counters.window_searches == 0
+
+
+def test_that_a_decoy_twin_outside_the_window_stops_the_fixes_within_one_full_search_period() -> None:
+    import cv2
+
+    from companion.vision.markers import aruco_dictionary
+
+    frames = _drifting_frames(30)
+    pipeline = VisionPipeline.from_config(external_config())
+    twin = cv2.aruco.generateImageMarker(aruco_dictionary("DICT_4X4_50"), 0, 48, borderBits=1)
+    refused_from = None
+    for k, (frame, q) in enumerate(frames):
+        image = frame.image.copy()
+        if k >= 12:  # the twin appears far from the marker (top-left corner), on a white margin
+            image[20:88, 20:88] = 255
+            image[30:78, 30:78] = twin
+        fix = pipeline.process(Frame(frame.t_s, frame.seq, image), q)
+        if k < 12:
+            assert fix is not None
+        elif fix is None and refused_from is None:
+            refused_from = k
+        if refused_from is not None:
+            # Once the whole-frame search has seen the twin, no frame is searched in a window again.
+            assert fix is None and pipeline.last_reject is RejectReason.DUPLICATE_ID, k
+    assert refused_from is not None and refused_from < 12 + 10
