@@ -1,5 +1,4 @@
-"""Marker detection + pose speed at 640x480 on one thread (whole frame, and in a window on consecutive
-frames), render cost, and the accuracy table.
+"""Marker detection + pose speed at 640x480 on one thread, render cost, and the accuracy table.
 
 Frames come from the synthetic camera (noise 2 grey levels, blur 0.8 px unless said), a 0.10 m marker
 1-3 m below a camera looking down, random tilt up to 15 deg and yaw; ``clutter`` is a background of 150
@@ -51,7 +50,7 @@ def _speed(out: dict[str, float]) -> None:
             external_config(f"camera.synthetic.clutter={clutter}", noise=2.0, blur=0.8), 60, seed=1
         )
         for refinement in ("edge", "subpix", "none"):
-            config = external_config(f"vision.refinement={refinement}", "vision.detector.roi=false")
+            config = external_config(f"vision.refinement={refinement}")
             pipeline = VisionPipeline.from_config(config)
             ms = _median_ms(pipeline.process, frames)
             assert pipeline.counters.fixes > 0.9 * pipeline.counters.frames, pipeline.counters
@@ -74,22 +73,6 @@ def _speed(out: dict[str, float]) -> None:
                     refine_corners_by_edges(image, c, 6)
                     samples.append(time.perf_counter() - t0)
             out["edge_refinement_per_marker_us"] = 1e6 * statistics.median(samples)
-
-
-def _window(out: dict[str, float]) -> None:
-    """Detection and process time on 60 consecutive frames of a drifting marker, window search on / off."""
-    camera = SyntheticCamera.from_config(external_config(noise=2.0, blur=0.5))
-    base, q = pose_at_range(np.random.default_rng(3), 2.0, tilt_deg=5.0, spread=0.0)
-    frames = [
-        (camera.render(0.05 * k, base + np.array([-0.2 + 0.01 * k, -0.1 + 0.005 * k, 0.0]), q), q)
-        for k in range(60)
-    ]
-    for roi in ("true", "false"):
-        pipeline = VisionPipeline.from_config(external_config(f"vision.detector.roi={roi}"))
-        key = "window" if roi == "true" else "whole_frame"
-        out[f"drifting_{key}_process_ms"] = _median_ms(pipeline.process, frames)
-        detector = pipeline.detector
-        out[f"drifting_{key}_detect_ms"] = _median_ms(lambda f, q, d=detector: d.detect(f.image), frames)
 
 
 def _render(out: dict[str, float]) -> None:
@@ -142,7 +125,6 @@ def run() -> dict[str, float]:
     load_config()  # fail early on a broken default config
     out: dict[str, float] = {}
     _speed(out)
-    _window(out)
     _render(out)
     _accuracy(out)
     return out

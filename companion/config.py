@@ -665,15 +665,6 @@ class DetectorConfig(Section, frozen=True):
     perspective_remove_pixel_per_cell: Annotated[int, msgspec.Meta(ge=2, le=32)] = 8
     #: A marker with a corner closer than this to the image edge is refused (it may be cut off), px.
     border_margin_px: NonNegative = 3.0
-    #: Search only a window around where the layout's markers were in the last frame (their bounding box
-    #: grown by ``roi_margin`` times its larger side on each side, at least 32 px), and the whole frame when
-    #: the window finds less than that frame did, after a frame without markers, and every
-    #: ``roi_full_frame_every``-th frame (so a decoy or a new marker outside the window is seen within that
-    #: many frames). The window holds ~1/8 of a 640x480 frame at 2 m: detection costs that much less.
-    #: External geometry only (the layout rides on the vehicle; an onboard camera's map is everywhere).
-    roi: bool = True
-    roi_margin: Annotated[float, msgspec.Meta(ge=0.25, le=4.0)] = 0.75
-    roi_full_frame_every: Annotated[int, msgspec.Meta(ge=1)] = 10
 
     def __post_init__(self) -> None:
         if self.adaptive_thresh_win_size_min > self.adaptive_thresh_win_size_max:

@@ -68,9 +68,6 @@ vision:                       # marker detection and pose (companion.vision)
     min_marker_perimeter_rate: 0.08    # smallest marker perimeter / larger image side (0.08 at 640 px: 13 px sides)
     perspective_remove_pixel_per_cell: 8  # px per cell when reading bits (cv2 default 4 misreads small blurred markers)
     border_margin_px: 3.0              # markers with a corner closer than this to the image edge are refused (may be cut off), px
-    roi: true                          # search a window around the markers' last place (external geometry), the whole frame when it finds less
-    roi_margin: 0.75                   # the window: the markers' bounding box grown by this x its larger side on each side (>= 32 px)
-    roi_full_frame_every: 10           # and the whole frame every N-th frame anyway (a decoy or a new marker is seen within N frames)
   pose:                       # IPPE ambiguity and the measurement covariance
     ambiguity_ratio: 3.0      # an IPPE solution stays a candidate while its reprojection RMS <= ratio x best + slack;
     ambiguity_slack_px: 0.5   #   among candidates the one nearest the predicted attitude wins

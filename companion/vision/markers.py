@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -95,8 +95,6 @@ class MarkerObservation:
 
     marker_id: int
     corners_px: FloatArray
-    #: The detector's corners before refinement and undistortion, frame pixels, shape (4, 2).
-    raw_corners_px: FloatArray = field(default_factory=lambda: np.zeros((4, 2)))
 
 
 @dataclass(frozen=True)
@@ -115,25 +113,8 @@ class Detections:
     duplicate_ids: tuple[int, ...] = ()
 
 
-def _detector_parameters(detector: DetectorConfig, refinement: str, min_perimeter_rate: float) -> Any:
-    """Return cv2.aruco.DetectorParameters of the config, with this smallest marker perimeter rate."""
-    params = cv2.aruco.DetectorParameters()
-    params.adaptiveThreshWinSizeMin = detector.adaptive_thresh_win_size_min
-    params.adaptiveThreshWinSizeMax = detector.adaptive_thresh_win_size_max
-    params.adaptiveThreshWinSizeStep = detector.adaptive_thresh_win_size_step
-    params.minMarkerPerimeterRate = min_perimeter_rate
-    params.perspectiveRemovePixelPerCell = detector.perspective_remove_pixel_per_cell
-    params.cornerRefinementMethod = _CV_REFINEMENT[refinement]
-    return params
-
-
 class MarkerDetector:
-    """cv2.aruco detection of a layout's markers with the configured corner refinement.
-
-    With ``window`` (and ``detector.roi``), a frame is searched only around where the layout was in the
-    last one, and over the whole frame when that finds less (see DetectorConfig.roi): the detector keeps
-    the last frame's bounding box, so one instance serves one camera stream.
-    """
+    """cv2.aruco detection of a layout's markers with the configured corner refinement."""
 
     def __init__(
         self,
@@ -142,8 +123,6 @@ class MarkerDetector:
         calibration: CameraCalibration,
         refinement: str = "edge",
         detector: DetectorConfig = DetectorConfig(),  # noqa: B008 - frozen, immutable default
-        *,
-        window: bool = True,
     ) -> None:
         dictionary = aruco_dictionary(dictionary_name)
         n_ids = int(dictionary.bytesList.shape[0])
@@ -154,21 +133,14 @@ class MarkerDetector:
                 )
         if refinement not in _CV_REFINEMENT:
             raise ConfigError(f"vision.refinement: unknown refinement {refinement!r}")
-        params = _detector_parameters(detector, refinement, detector.min_marker_perimeter_rate)
+        params = cv2.aruco.DetectorParameters()
+        params.adaptiveThreshWinSizeMin = detector.adaptive_thresh_win_size_min
+        params.adaptiveThreshWinSizeMax = detector.adaptive_thresh_win_size_max
+        params.adaptiveThreshWinSizeStep = detector.adaptive_thresh_win_size_step
+        params.minMarkerPerimeterRate = detector.min_marker_perimeter_rate
+        params.perspectiveRemovePixelPerCell = detector.perspective_remove_pixel_per_cell
+        params.cornerRefinementMethod = _CV_REFINEMENT[refinement]
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
-        self._dictionary = dictionary
-        self._config = detector
-        self._window_search = window and detector.roi
-        #: Window detectors by window side (px, a multiple of 32): cv2 scales minMarkerPerimeterRate by the
-        #: searched image's larger side, so each window size gets the rate that keeps the frame's minimum.
-        self._window_detectors: dict[int, Any] = {}
-        #: The layout's markers' bounding box in the last frame (x0, y0, x1, y1, px) and the ids in it.
-        self._box: tuple[float, float, float, float] | None = None
-        self._box_ids: frozenset[int] = frozenset()
-        self._frames_since_full = 0
-        #: Frames searched in a window and over the whole frame, since start.
-        self.window_searches = 0
-        self.full_searches = 0
         self._ids = frozenset(int(i) for i in marker_ids)
         self._refinement = refinement
         self._cells_per_side = int(dictionary.markerSize) + 2
@@ -188,81 +160,9 @@ class MarkerDetector:
 
     def detect(self, gray: UInt8Array) -> Detections:
         """Return the layout's markers found in a grayscale uint8 image of the calibrated size."""
-        window = self._window(gray.shape)
-        if window is not None:
-            x0, y0, x1, y1 = window
-            corners, ids, _ = self._window_detector(max(x1 - x0, y1 - y0)).detectMarkers(
-                np.ascontiguousarray(gray[y0:y1, x0:x1])
-            )
-            if ids is not None and len(ids) > 0:
-                offset = np.array([x0, y0], dtype=np.float64)
-                corners = [np.asarray(c, dtype=np.float64) + offset for c in corners]
-                found = self._collect(gray, corners, ids, window)
-                if found is not None:
-                    self.window_searches += 1
-                    self._frames_since_full += 1
-                    self._remember(found)
-                    return found
         corners, ids, _ = self._detector.detectMarkers(gray)
-        self.full_searches += 1
-        self._frames_since_full = 0
-        found = self._collect(gray, corners, ids, None) if ids is not None and len(ids) > 0 else None
-        found = found if found is not None else Detections(())
-        self._remember(found)
-        return found
-
-    def _window(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-        """Return the window (x0, y0, x1, y1, px) to search this frame, or None for the whole frame."""
-        box = self._box
-        if (
-            box is None
-            or not self._window_search
-            or self._frames_since_full + 1 >= self._config.roi_full_frame_every
-        ):
-            return None
-        h, w = int(shape[0]), int(shape[1])
-        bx0, by0, bx1, by1 = box
-        grow = max(32.0, self._config.roi_margin * max(bx1 - bx0, by1 - by0))
-        side = math.ceil((max(bx1 - bx0, by1 - by0) + 2.0 * grow) / 32.0) * 32
-        if side >= min(w, h):
-            return None  # the markers fill the frame: a window would save nothing
-        cx, cy = 0.5 * (bx0 + bx1), 0.5 * (by0 + by1)
-        x0 = min(max(0, int(cx - side / 2)), w - side)
-        y0 = min(max(0, int(cy - side / 2)), h - side)
-        return x0, y0, x0 + side, y0 + side
-
-    def _window_detector(self, side_px: int) -> Any:
-        detector = self._window_detectors.get(side_px)
-        if detector is None:
-            # Same smallest marker, in frame pixels, as the whole-frame search.
-            rate = min(3.9, self._config.min_marker_perimeter_rate * max(self._size) / side_px)
-            params = _detector_parameters(self._config, self._refinement, rate)
-            detector = self._window_detectors[side_px] = cv2.aruco.ArucoDetector(self._dictionary, params)
-        return detector
-
-    def _remember(self, found: Detections) -> None:
-        """Keep where the layout's markers were (the next window), or forget it after a doubtful frame."""
-        if not found.observations or found.duplicate_ids or found.at_border_ids:
-            self._box, self._box_ids = None, frozenset()
-            return
-        pts = np.concatenate([o.raw_corners_px for o in found.observations])
-        self._box = (
-            float(pts[:, 0].min()),
-            float(pts[:, 1].min()),
-            float(pts[:, 0].max()),
-            float(pts[:, 1].max()),
-        )
-        self._box_ids = frozenset(o.marker_id for o in found.observations)
-
-    def _collect(
-        self,
-        gray: UInt8Array,
-        corners: Sequence[Any],
-        ids: Any,
-        window: tuple[int, int, int, int] | None,
-    ) -> Detections | None:
-        """Return the layout's markers among cv2's detections (frame pixels), or None when a window search
-        must be repeated on the whole frame: it lost a marker of the last frame or one touches its edge."""
+        if ids is None or len(ids) == 0:
+            return Detections(())
         w, h = self._size
         m = self._border_px
         observations: list[MarkerObservation] = []
@@ -279,8 +179,6 @@ class MarkerDetector:
             if mid in duplicates:
                 continue
             c = np.asarray(marker_corners, dtype=np.float64).reshape(4, 2)
-            if window is not None and _near_window_edge(c, window, (w, h), m + 2.0):
-                return None  # possibly cut by the window, not by the frame
             if (
                 np.any(c[:, 0] < m)
                 or np.any(c[:, 1] < m)
@@ -296,25 +194,8 @@ class MarkerDetector:
                     fallbacks += 1
             if refined is None:
                 refined = c if undistort is None else undistort(c)
-            observations.append(MarkerObservation(mid, refined, c))
-        if window is not None and not self._box_ids <= {o.marker_id for o in observations}:
-            return None
+            observations.append(MarkerObservation(mid, refined))
         return Detections(tuple(observations), tuple(unknown), tuple(at_border), fallbacks, tuple(duplicates))
-
-
-def _near_window_edge(
-    corners_px: FloatArray, window: tuple[int, int, int, int], size: tuple[int, int], margin_px: float
-) -> bool:
-    """Return whether a corner lies within ``margin_px`` of a window edge that is not the frame's edge."""
-    x0, y0, x1, y1 = window
-    w, h = size
-    x, y = corners_px[:, 0], corners_px[:, 1]
-    return bool(
-        (x0 > 0 and np.any(x < x0 + margin_px))
-        or (y0 > 0 and np.any(y < y0 + margin_px))
-        or (x1 < w and np.any(x > x1 - 1 - margin_px))
-        or (y1 < h and np.any(y > y1 - 1 - margin_px))
-    )
 
 
 # --- pose ----------------------------------------------------------------------------------------------

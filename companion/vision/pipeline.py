@@ -79,8 +79,6 @@ class VisionCounters:
     refine_fallbacks: int
     #: Fixes where the prediction chose an IPPE solution other than the lowest-error one.
     prediction_overrides: int
-    #: Frames searched only in the window around the markers' last place (the rest: the whole frame).
-    window_searches: int = 0
 
 
 class VisionPipeline:
@@ -125,8 +123,6 @@ class VisionPipeline:
             calib,
             config.vision.refinement,
             config.vision.detector,
-            # An onboard camera over a marker map sees new markers anywhere in the frame: no window.
-            window=config.vision.geometry == "external",
         )
         solver = PoseSolver(geometry.markers, calib.camera_matrix, config.vision.pose)
         return cls(
@@ -156,7 +152,6 @@ class VisionPipeline:
             duplicate_id=r[RejectReason.DUPLICATE_ID],
             refine_fallbacks=self._refine_fallbacks,
             prediction_overrides=self._overrides,
-            window_searches=self.detector.window_searches,
         )
 
     def _reject(self, reason: RejectReason) -> None:
