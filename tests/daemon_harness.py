@@ -151,6 +151,8 @@ class SimRig:
         self.camera: subprocess.Popen[bytes] | None = None
         self.daemon: subprocess.Popen[bytes] | None = None
         self.daemon_log = tmp / "daemon.log"
+        self.vehicle_log = tmp / "vehicle-sim.log"
+        self.camera_log = tmp / "camera-sim.log"
 
     def start_vehicle(self) -> None:
         args = [
@@ -169,7 +171,8 @@ class SimRig:
             "--sim-set",
             f"truth_port={self.truth_local_port}",
         ]
-        self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with self.vehicle_log.open("ab") as log:  # kept: a vehicle that could not bind its port says so here
+            self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
     def start_camera(self) -> None:
         self.camera_socket.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +184,8 @@ class SimRig:
             "--truth-rate", "100",
             "--forward-truth", f"udpout:127.0.0.1:{self.truth_port}",
         ]  # fmt: skip
-        self.camera = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with self.camera_log.open("ab") as log:
+            self.camera = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
 
     def start_daemon(self, watchdog_usec: int = 2_000_000) -> None:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(watchdog_usec))
@@ -223,8 +227,24 @@ class SimRig:
             time.sleep(0.1)
         raise AssertionError(
             f"timed out waiting for {what}; last status: {json.dumps(last)[:2000]}\n"
-            f"{self.daemon_text()[-3000:]}"
+            f"{self.peers_text()}\n{self.daemon_text()[-3000:]}"
         )
+
+    def peers_text(self) -> str:
+        """Return whether the vehicle and camera processes run (or how they ended) and their output's tail."""
+        lines = []
+        for name, proc, path in (
+            ("vehicle-sim", self.vehicle, self.vehicle_log),
+            ("camera-sim", self.camera, self.camera_log),
+        ):
+            if proc is None:
+                lines.append(f"{name}: not started")
+                continue
+            rc = proc.poll()
+            state = "running" if rc is None else f"exited with {rc}"
+            tail = path.read_text(errors="replace")[-1500:] if path.exists() else ""
+            lines.append(f"{name} (pid {proc.pid}): {state}; its output ends: {tail!r}")
+        return "\n".join(lines)
 
     def status(self) -> dict[str, Any]:
         """Return the daemon's status (asked in-process)."""
