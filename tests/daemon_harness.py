@@ -108,6 +108,12 @@ def replies(path: Path, data: bytes, timeout_s: float = 10.0) -> list[dict[str, 
     return [json.loads(line) for line in exchange(path, data, timeout_s).splitlines() if line.strip()]
 
 
+def _spawn(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """Return a process started from the repository, its stdout and stderr appended to ``log_path``."""
+    with log_path.open("ab") as log:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(args, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
 class SimRig:
     """vehicle-sim + companion run, wired on free loopback ports, in ``tmp``."""
 
@@ -171,8 +177,8 @@ class SimRig:
             "--sim-set",
             f"truth_port={self.truth_local_port}",
         ]
-        with self.vehicle_log.open("ab") as log:  # kept: a vehicle that could not bind its port says so here
-            self.vehicle = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        # Its output is kept: a vehicle that could not bind its port says so there.
+        self.vehicle = _spawn(args, self.vehicle_log)
 
     def start_camera(self) -> None:
         self.camera_socket.parent.mkdir(parents=True, exist_ok=True)
@@ -184,19 +190,15 @@ class SimRig:
             "--truth-rate", "100",
             "--forward-truth", f"udpout:127.0.0.1:{self.truth_port}",
         ]  # fmt: skip
-        with self.camera_log.open("ab") as log:
-            self.camera = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        self.camera = _spawn(args, self.camera_log)
 
     def start_daemon(self, watchdog_usec: int = 2_000_000) -> None:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(watchdog_usec))
-        with self.daemon_log.open("ab") as log:  # the child keeps its own copy of the descriptor
-            self.daemon = subprocess.Popen(
-                [sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path)],
-                cwd=ROOT,
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
+        self.daemon = _spawn(
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path)],
+            self.daemon_log,
+            env,
+        )
 
     def start(self) -> SimRig:
         self.start_camera()
