@@ -27,6 +27,7 @@ from companion.control.thrust import HoverThrustEstimator, ThrustMap
 from companion.dynamics import STANDARD_GRAVITY_M_S2, AttitudeResponse, PlantParams
 from companion.errors import ConfigError
 from companion.estimation import EkfSettings, ProcessNoise
+from companion.estimation.tilt_bias import TiltBiasParams
 from companion.executive import EngageMode, ExecutiveParams, FailsafeAction
 from companion.flight import FlightParams
 
@@ -456,6 +457,24 @@ class EstimatorCoastConfig(Section, frozen=True):
     sigma_m_s2: Positive = 0.05
 
 
+class EstimatorTiltBiasConfig(Section, frozen=True):
+    """The autopilot's tilt bias, seen as its attitude less the camera's (companion.estimation.tilt_bias)."""
+
+    #: Estimate it in the air and point eq. 1's thrust where the vehicle really points (needs fixes with an
+    #: attitude: a marker pose). Off by default: it trusts the camera's attitude, which an external camera far
+    #: from a small marker measures poorly; configs/sitl.yaml turns it on for PX4 SIH's known tilt error.
+    enabled: bool = False
+    #: Spread (standard deviation per axis) of the autopilot's tilt error, deg, and its 1/e time, s.
+    wander_sigma_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 1.0
+    wander_correlation_s: Positive = 3.0
+    #: Noise of the camera's roll and pitch per frame, deg.
+    camera_sigma_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 0.4
+    #: Gate on a measurement's innovation, in its standard deviations (ten in a row that agree restart it).
+    gate_sigma: Positive = 4.0
+    #: A measured bias beyond this is refused outright, deg.
+    max_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 5.0
+
+
 class EstimatorConfig(Section, frozen=True):
     """The extended Kalman filter of eq. 10 (companion.estimation)."""
 
@@ -478,6 +497,7 @@ class EstimatorConfig(Section, frozen=True):
     #: Zero-velocity update while PX4 reports the vehicle landed (and we are not taking off), m/s; 0: off.
     zero_velocity_sigma_m_s: NonNegative = 0.05
     coast: EstimatorCoastConfig = EstimatorCoastConfig()
+    tilt_bias: EstimatorTiltBiasConfig = EstimatorTiltBiasConfig()
     #: How old a measurement may be and still be applied at its own time, s.
     history_s: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.3
     #: Longest single prediction step, s.
@@ -841,6 +861,21 @@ def flight_params(config: Config) -> FlightParams:
         coast_after_s=config.estimator.coast.after_s,
         coast_average_s=config.estimator.coast.average_s,
         coast_sigma_m_s2=config.estimator.coast.sigma_m_s2,
+        tilt_bias=tilt_bias_params(config),
+    )
+
+
+def tilt_bias_params(config: Config) -> TiltBiasParams | None:
+    """Return how the autopilot's tilt bias is estimated, None when ``estimator.tilt_bias`` is off."""
+    b = config.estimator.tilt_bias
+    if not b.enabled:
+        return None
+    return TiltBiasParams(
+        wander_sigma_rad=math.radians(b.wander_sigma_deg),
+        wander_correlation_s=b.wander_correlation_s,
+        camera_sigma_rad=math.radians(b.camera_sigma_deg),
+        gate_sigma=b.gate_sigma,
+        max_rad=math.radians(b.max_deg),
     )
 
 

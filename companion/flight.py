@@ -7,7 +7,8 @@ Per tick it
 
 1. fuses the measurements that arrived (camera fixes, the autopilot's attitude) in validity-time order into
    the EKF and predicts to the tick (starting the filter from the first fix, restarting it when the camera
-   refuses it off the route);
+   refuses it off the route); each accepted fix's marker attitude, against the autopilot's at its capture
+   time, updates the autopilot's tilt bias the model applies (:mod:`companion.estimation.tilt_bias`);
 2. judges the estimate (finite, tight enough, fixes arriving) and runs the mission executive;
 3. turns the executive's reference into a setpoint by the phase of the flight (:class:`SetpointKind`):
    *idle* on the ground before take-off, *lift-off* (level, thrust from the height law) until the vehicle
@@ -19,7 +20,8 @@ Ground rules (each has a test): the filter's velocity is held at zero while the 
 vehicle landed and we are not lifting it off (zero-velocity update), so camera noise on the ground never
 reads as motion; no tilt is commanded while the vehicle is on the ground; the disturbance states restart
 and the hover-thrust estimator starts learning only once the vehicle is in the air (PX4's
-mc_hover_thrust_estimator waits for 1 m above ground; here ``hte_min_height_m``).
+mc_hover_thrust_estimator waits for 1 m above ground; here ``hte_min_height_m``); the autopilot's tilt bias
+is estimated only in the air, from zero at each lift-off (on the ground the legs hold the tilt).
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ import numpy.typing as npt
 from companion import frames
 from companion.control.command import AttitudeThrustCommand, ControlLaw
 from companion.control.thrust import HoverThrustEstimate, HoverThrustEstimator, ThrustMap, motion_noise_scale
-from companion.estimation import DIST, EkfSettings, EstimatorHealth, ExtendedKalmanFilter
+from companion.estimation import DIST, EkfSettings, EstimatorHealth, ExtendedKalmanFilter, Outcome
+from companion.estimation.tilt_bias import TiltBiasEstimator, TiltBiasParams
 from companion.executive import (
     MODE_OFFBOARD,
     Command,
@@ -103,6 +106,9 @@ class FlightParams:
     coast_after_s: float = 0.25
     coast_average_s: float = 1.0
     coast_sigma_m_s2: float = 0.05
+    #: The autopilot's tilt bias seen through the camera's attitude (None: not estimated, eq. 1 trusts the
+    #: autopilot's attitude): see companion.estimation.tilt_bias.
+    tilt_bias: TiltBiasParams | None = None
 
 
 #: A gap between two ticks longer than this is a stall of the loop (not of the autopilot), s.
@@ -187,6 +193,9 @@ class FlightCore:
         self._disturbance_seen: deque[tuple[float, FloatArray]] = deque()
         #: The newest accepted fix's time when the disturbance last coasted (once per pause).
         self._coasted_after_fix_s = -math.inf
+        self.tilt_bias: TiltBiasEstimator | None = (
+            TiltBiasEstimator(params.tilt_bias) if params.tilt_bias is not None else None
+        )
 
     # --- the tick ------------------------------------------------------------------------------------
 
@@ -242,8 +251,12 @@ class FlightCore:
 
     def _estimate(self, t: float, inp: TickInput, notes: list[str]) -> VehicleState | None:
         """Fuse what arrived, in validity-time order, and predict to ``t``; None before the filter starts."""
+        tilt = self.tilt_bias
         if inp.attitude is not None:
             self.latest_attitude = inp.attitude
+            if tilt is not None:
+                e = inp.attitude.euler_rad
+                tilt.add_attitude(inp.attitude.t_s, float(e[0]), float(e[1]))
         if inp.imu is not None:
             self.latest_imu = inp.imu
         if inp.attitude is not None or inp.imu is not None:
@@ -270,8 +283,17 @@ class FlightCore:
             if isinstance(m, AttitudeSample):
                 ekf.update_attitude(m.t_s, m.euler_rad, m.body_rates_rad_s, self.params.R_attitude)
             else:
-                ekf.update_position(m.t_s, m.position_m, m.covariance_m2)
+                outcome = ekf.update_position(m.t_s, m.position_m, m.covariance_m2)
                 self.latest_fix = m
+                if (
+                    tilt is not None
+                    and self._airborne
+                    and outcome is Outcome.ACCEPTED
+                    and m.attitude_wxyz is not None
+                ):
+                    e = frames.euler_from_quaternion(m.attitude_wxyz)
+                    if tilt.add_camera(m.t_s, float(e[0]), float(e[1])):
+                        ekf.set_tilt_bias(*tilt.bias_rad)
         if ekf.position_resets != self.position_resets_seen:
             self.position_resets_seen = ekf.position_resets
             notes.append("estimator re-locked onto the camera: fixes agreed on a line the prediction missed")
@@ -346,7 +368,10 @@ class FlightCore:
         t0 = max(fix.t_s, att.t_s)
         notes.append("estimator started at " + ", ".join(f"{float(v):.3f}" for v in fix.position_m) + " m")
         self.position_resets_seen = 0
-        return ExtendedKalmanFilter(self.params.ekf, t0, x0, P0, self.hold_input(att.euler_rad))
+        ekf = ExtendedKalmanFilter(self.params.ekf, t0, x0, P0, self.hold_input(att.euler_rad))
+        if self.tilt_bias is not None:
+            ekf.set_tilt_bias(*self.tilt_bias.bias_rad)
+        return ekf
 
     def hold_input(self, euler: npt.ArrayLike) -> FloatArray:
         """Return the input that models 'the autopilot holds this attitude at level thrust'."""
@@ -418,14 +443,23 @@ class FlightCore:
                 if self.ekf is not None:
                     self.ekf.reset_disturbance(self.params.disturbance_sigma_m_s2)
                     self._disturbance_seen.clear()
+                self._restart_tilt_bias()
                 notes.append("lift-off: disturbance estimate restarted")
         elif ap.landed and not self._was_landed:
             self._airborne = False
             self._ground_z_m = z
+            self._restart_tilt_bias()
             notes.append("touchdown")
         if not ap.armed:
             self.hover = self.params.hte.initial(self.params.hover_thrust)  # PX4 resets it when disarmed
         self._was_landed = ap.landed
+
+    def _restart_tilt_bias(self) -> None:
+        """Forget the autopilot's tilt bias (the ground holds the vehicle's tilt, not the thrust)."""
+        if self.tilt_bias is not None:
+            self.tilt_bias.restart()
+            if self.ekf is not None:
+                self.ekf.set_tilt_bias(0.0, 0.0)
 
     def _height_above_ground(self, state: VehicleState | None) -> float:
         """Return the estimate's height above where the vehicle last stood, m (unknown: inf in the air, 0

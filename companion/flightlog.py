@@ -44,7 +44,8 @@ _E = ("roll", "pitch", "yaw")
 #: ``tick_s`` when it was due on the 100 Hz grid. String columns: ``state``, ``phase``, ``setpoint`` (what the
 #: setpoint was made of: none, idle, lift_off, track; companion.flight.SetpointKind), ``px4_mode`` (PX4's
 #: mode as last reported). ``imu_f*`` is the newest IMU specific force (FLU body), ``truth_age_ms`` the age
-#: of the simulator truth sample the true_* columns were extrapolated from.
+#: of the simulator truth sample the true_* columns were extrapolated from, ``tilt_bias_*`` the autopilot's
+#: attitude less the camera's as the model applies it (companion.estimation.tilt_bias; 0 when off).
 COLUMNS: tuple[str, ...] = (
     "t_s",
     "tick_s",
@@ -78,6 +79,8 @@ COLUMNS: tuple[str, ...] = (
     *(f"imu_f{a}_m_s2" for a in _XYZ),
     "truth_age_ms",
     "px4_mode",
+    "tilt_bias_roll_rad",
+    "tilt_bias_pitch_rad",
 )
 _STRING_COLUMNS = {"state", "phase", "setpoint", "px4_mode"}
 

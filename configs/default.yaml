@@ -102,6 +102,13 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
     after_s: 0.25             # once no fix has been accepted for this long, s (0: never)
     average_s: 1.0            # the mean over the fixes of this long before the pause, s
     sigma_m_s2: 0.05          # fused as a prior with this standard deviation per axis, m/s^2
+  tilt_bias:                  # the autopilot's roll/pitch less the camera's (marker pose): where the thrust really points
+    enabled: false            # in the air: PX4 flies its own attitude estimate, which stands off the truth (SIH: ~1 deg); on in configs/sitl.yaml
+    wander_sigma_deg: 1.0     # spread of that error per axis, deg (0-30] ...
+    wander_correlation_s: 3.0 # ... and its 1/e time, s
+    camera_sigma_deg: 0.4     # noise of the marker pose's roll and pitch per frame, deg (0-30]
+    gate_sigma: 4.0           # a measurement this many sigma off is refused (ten in a row that agree restart it)
+    max_deg: 5.0              # a measured bias beyond this is refused outright (a wrong pose), deg (0-30]
   zero_velocity_sigma_m_s: 0.05  # zero-velocity update while PX4 reports the vehicle landed and we are not taking off, m/s; 0: off
   history_s: 0.3              # oldest measurement still applied at its own time (then re-propagated), s (0-2]
   max_predict_step_s: 0.02    # longest single prediction step, s

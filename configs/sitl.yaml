@@ -44,6 +44,10 @@ estimator:
     # makes (0.1-0.2 m/s^2). Route A on real PX4: RMS 40-61 mm at the default 0.05, 16-21 mm at 0.6 (hover
     # 7-9 mm), 16-22 mm but hover 10-17 mm and one take-off lost at 1.0 (README "Running against PX4 SITL").
     disturbance_m_s2_per_rt_s: 0.6
+  tilt_bias:
+    # Measure that tilt error itself, as PX4's attitude less the camera's marker attitude, and point the
+    # model's thrust where the vehicle really points (README "State estimation").
+    enabled: true
 
 control:
   law: full_order             # the model above carries PX4's 50 ms attitude delay: the law predicts across it

@@ -37,6 +37,7 @@ LOCKSTEP_MODULES = frozenset(
         "test_purity",
         "test_route",
         "test_sim_camera",
+        "test_tilt_bias",
         "test_transfer",
         "test_vehicle_sim",
         "test_vision_geometry",

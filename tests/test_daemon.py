@@ -56,6 +56,8 @@ def test_that_companion_sim_flies_a_mission_lands_and_reports(tmp_path: Path) ->
             str(out_json),
             "--timeout",
             "90",
+            "--set",
+            "estimator.tilt_bias.enabled=true",
         ],
         capture_output=True,
         text=True,
@@ -87,6 +89,13 @@ def test_that_companion_sim_flies_a_mission_lands_and_reports(tmp_path: Path) ->
     # processes take ~110 % of the two cores beside the daemon's ~75 %, and the daemon's loop waits for a core
     # now and then: p50 0.9-2.4 ms measured; alone on its Pi there is no simulator beside it.)
     assert metrics["latency_ms_median"] is not None and metrics["loop_jitter_p50_ms"] < 3.0
+    # The camera's marker attitude reaches the tilt-bias estimate in the air: this vehicle's autopilot has no
+    # tilt error, so the estimate is the camera's noise averaged (0.45 deg per frame on these images).
+    cols = read_table(flight / "flight.csv")
+    route = np.array([p == "route" for p in cols["phase"]])
+    bias = np.stack([cols["tilt_bias_roll_rad"], cols["tilt_bias_pitch_rad"]], axis=1)[route]
+    assert np.all(np.isfinite(bias)) and np.any(bias != 0.0)
+    assert float(np.max(np.abs(bias))) < np.radians(1.0)
 
 
 def test_that_the_daemon_speaks_sd_notify_and_a_bad_mission_is_refused_without_harm(rig: SimRig) -> None:

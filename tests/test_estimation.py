@@ -122,6 +122,33 @@ def test_that_the_transition_jacobian_equals_central_differences(
         xn = x[:n]
         _, F = transition(xn, uu, model, c)
         _assert_jacobian(F, _central_difference(lambda xx, c=c: transition(xx, uu, model, c)[0], xn))
+    # With the autopilot's tilt bias applied: still the exact derivative.
+    c = step_coefficients(model, h, 15)
+    b = (0.03, -0.02)
+    _, F = transition(x, uu, model, c, tilt_bias_rad=b)
+    _assert_jacobian(F, _central_difference(lambda xx: transition(xx, uu, model, c, tilt_bias_rad=b)[0], x))
+
+
+def test_that_a_tilt_bias_points_the_thrust_along_the_true_attitude() -> None:
+    # The Euler states follow the autopilot's attitude; the vehicle points that less the bias. A step with
+    # the bias moves position and velocity as a step of the true attitude (states and references shifted by
+    # the bias: eq. 2 is linear with unit gain) does, and leaves the Euler states the autopilot's.
+    model = SETTINGS.model
+    c = step_coefficients(model, 0.01, 15)
+    x = np.array([0.1, 0.2, 1.0, 0.3, -0.1, 0.05, 0.04, -0.03, 0.5, 0.1, 0.2, -0.1, 0.1, 0.0, -0.2])
+    u = np.array([0.45 * 9.80665, 0.06, -0.02, 0.5])
+    b = np.array([0.02, -0.015])
+    biased, F_biased = transition(x, u, model, c, tilt_bias_rad=(float(b[0]), float(b[1])))
+    x_true, u_true = x.copy(), u.copy()
+    x_true[6:8] -= b
+    u_true[1:3] -= b
+    true, F_true = transition(x_true, u_true, model, c)
+    np.testing.assert_allclose(biased[:6], true[:6], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(biased[6:8], true[6:8] + b, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(F_biased, F_true, rtol=0, atol=1e-15)
+    # And it is not a no-op: 1 deg of roll bias at hover thrust is 0.17 m/s^2 sideways.
+    unbiased, _ = transition(x, u, model, c)
+    assert abs(float(biased[4] - unbiased[4])) > 1e-4
 
 
 @given(states)
@@ -443,6 +470,24 @@ def test_that_the_output_state_carries_the_disturbance_estimate() -> None:
         HOVER_U,
     )
     assert tuple(twelve.state().disturbance_m_s2) == (0.0, 0.0, 0.0)
+
+
+def test_that_the_output_state_carries_the_push_of_the_tilt_bias_at_the_acting_thrust() -> None:
+    # Level in the autopilot's eyes, rolled -b in truth: the thrust pushes (u1/m)(0, sin b, cos b - 1) (ENU,
+    # yaw 0), which the control law must cancel like any disturbance; the filter's states stay as they are.
+    x0 = np.zeros(15)
+    x0[DIST] = (0.5, -0.1, 0.0)
+    f = ExtendedKalmanFilter(SETTINGS, 0.0, x0, P0, HOVER_U)
+    b = math.radians(1.0)
+    f.set_tilt_bias(b, 0.0)
+    assert f.tilt_bias_rad == (b, 0.0)
+    a = HOVER_U[0] / SETTINGS.model.mass_kg
+    np.testing.assert_allclose(
+        f.state().disturbance_m_s2, (0.5, -0.1 + a * math.sin(b), a * (math.cos(b) - 1.0)), atol=1e-12
+    )
+    np.testing.assert_array_equal(f.x[DIST], (0.5, -0.1, 0.0))
+    f.set_tilt_bias(math.nan, 0.0)  # refused, counted, the bias kept
+    assert f.tilt_bias_rad == (b, 0.0) and f.health().non_finite_inputs == 1
 
 
 # --- FilterPy ------------------------------------------------------------------------------------------

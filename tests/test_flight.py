@@ -56,6 +56,30 @@ def _take_off(seed: int) -> FlightSimResult:
     )
 
 
+def test_that_on_the_px4_like_vehicle_the_tilt_bias_takes_out_most_of_ekf2s_tilt_error() -> None:
+    # sih-quad flies EKF2's tilt error: PX4 holds its estimate at our setpoint, ~0.9 deg (std) off the truth
+    # for seconds at a time (real PX4 on SIH: roll mean -0.95 deg, std 0.56-1.19). The camera's marker
+    # attitude shows it; what the core estimates of it must leave well under the error itself.
+    r = fly("sih-quad", SHORT_HOP, seed=0, config_path=SITL_CONFIG)
+    assert r.completed, r.outcome
+    tr = r.trace
+    air = np.asarray(tr["airborne"])
+    err, bias = np.asarray(tr["tilt_error"])[air], np.asarray(tr["tilt_bias"])[air]
+    spread = float(np.linalg.norm(np.std(err, axis=0)))
+    left = float(np.linalg.norm(np.std(err - bias, axis=0)))
+    assert spread > math.radians(0.5), "the vehicle must fly a tilt error for this test to mean anything"
+    assert left < 0.65 * spread, f"tilt error {math.degrees(spread):.2f} deg, left {math.degrees(left):.2f}"
+    assert float(np.max(np.abs(np.mean(err - bias, axis=0)))) < math.radians(0.2)
+    off = fly(
+        "sih-quad",
+        SHORT_HOP,
+        seed=0,
+        config_path=SITL_CONFIG,
+        overrides=["estimator.tilt_bias.enabled=false"],
+    )
+    assert np.all(np.asarray(off.trace["tilt_bias"])[np.asarray(off.trace["airborne"])] == 0.0)
+
+
 @pytest.mark.slow
 def test_that_every_one_of_thirty_take_offs_with_varied_seeds_and_timing_reaches_the_route() -> None:
     with ProcessPoolExecutor(max_workers=2) as pool:

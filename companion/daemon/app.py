@@ -493,6 +493,7 @@ class Daemon:
             *(tuple(imu.specific_force_flu_m_s2) if imu is not None else nan3),
             (now - truth.t_s) * 1000.0 if truth is not None else math.nan,
             mode,
+            *(self.core.ekf.tilt_bias_rad if self.core.ekf is not None else (math.nan, math.nan)),
         )
         assert len(row) == len(COLUMNS)
         log.row(row)
@@ -686,6 +687,7 @@ class Daemon:
                 "states": None if self.ekf is None else self.ekf.n,
                 "resets": self.core.estimator_resets,
                 "airborne": self.core.airborne,
+                "tilt_bias": self._tilt_bias_status(),
             },
             "vision": None if self.vision_counters is None else asdict(self.vision_counters),
             "camera_faults": None if self.camera_faults is None else self.camera_faults.stats(),
@@ -699,6 +701,19 @@ class Daemon:
             "last_start": self._start,
             "flight_log": None if self.flight_log is None else str(self.flight_log.directory),
             "previous_run": self.previous_flight,
+        }
+
+    def _tilt_bias_status(self) -> dict[str, Any] | None:
+        """Return the autopilot's tilt bias as the model applies it (deg) and the camera attitudes used."""
+        tilt = self.core.tilt_bias
+        if tilt is None:
+            return None
+        roll, pitch = self.ekf.tilt_bias_rad if self.ekf is not None else tilt.bias_rad
+        return {
+            "roll_deg": round(math.degrees(roll), 3),
+            "pitch_deg": round(math.degrees(pitch), 3),
+            "camera_attitudes_used": tilt.accepted,
+            "camera_attitudes_refused": tilt.refused,
         }
 
     def _cpu_summary(self) -> dict[str, Any]:

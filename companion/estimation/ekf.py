@@ -60,6 +60,7 @@ from companion.estimation.models import (
     process_noise_covariance,
     state_size,
     step_coefficients,
+    thrust_axis_and_jacobian,
     transition,
     wrap,
 )
@@ -338,6 +339,8 @@ class ExtendedKalmanFilter:
         self._u_values: list[FloatArray] = [u]
         self._u_known: list[bool] = [True]
         self._nodes: list[_Node] = [_Node(self._t, self._x, self._P, None)]
+        #: The autopilot's attitude less the true one (roll, pitch), rad: see set_tilt_bias.
+        self._tilt_bias = (0.0, 0.0)
         self._steps: dict[tuple[float, bool], tuple[StepCoefficients, FloatArray]] = {}
         self._H_position = position_jacobian(n)
         self._H_velocity = np.zeros((3, n))
@@ -387,11 +390,46 @@ class ExtendedKalmanFilter:
         P = self._P
         return math.sqrt(max(P[0, 0], P[1, 1], P[2, 2], 0.0))
 
+    @property
+    def tilt_bias_rad(self) -> tuple[float, float]:
+        """Return the (roll, pitch) bias of the autopilot's attitude the model applies, rad."""
+        return self._tilt_bias
+
+    def set_tilt_bias(self, roll_rad: float, pitch_rad: float) -> None:
+        """Set how far the autopilot's attitude (the Euler states) stands off the true one, rad.
+
+        From now on eq. 1's thrust acts along the Euler states less this bias (models.transition); a
+        replay re-propagates with the bias of the present (it moves over seconds, a replay spans < 0.3 s).
+        Non-finite values are refused (counted as non-finite inputs).
+        """
+        if not math.isfinite(roll_rad + pitch_rad):
+            self.non_finite_inputs += 1
+            return
+        self._tilt_bias = (float(roll_rad), float(pitch_rad))
+
     def state(self) -> VehicleState:
-        """Return the estimate as the controller's VehicleState, disturbance filled from the DIST states."""
+        """Return the estimate as the controller's VehicleState, disturbance filled from the DIST states.
+
+        With a tilt bias the disturbance also carries the push it makes at the acting thrust: the control
+        law, which points the thrust along the autopilot's attitude, then cancels it like any other.
+        """
         x = self._x.copy()  # one private copy; the state's vectors are views on it
         w = x[DIST] if self.n == N_STATE_DISTURBANCE else np.zeros(3)
+        if self._tilt_bias != (0.0, 0.0):
+            w = w + self._tilt_push(x)
         return VehicleState(self._t, x[POS], x[VEL], x[EUL], x[EUL_RATE], w)
+
+    def _tilt_push(self, x: FloatArray) -> FloatArray:
+        """Return the acceleration (ENU, m/s^2) the tilt bias adds at the acting thrust: (u1/m) (R(eta - b)
+        - R(eta)) e3 of eq. 1."""
+        i = bisect.bisect_right(self._u_times, self._t + TIME_EPS_S) - 1
+        u1 = float(self._u_values[i][0])
+        roll, pitch, yaw = float(x[EUL.start]), float(x[EUL.start + 1]), float(x[EUL.start + 2])
+        br, bp = self._tilt_bias
+        true_axis, _ = thrust_axis_and_jacobian(roll - br, pitch - bp, yaw)
+        axis, _ = thrust_axis_and_jacobian(roll, pitch, yaw)
+        scale = u1 / self.settings.model.mass_kg
+        return np.array([scale * (a - b) for a, b in zip(true_axis, axis, strict=True)])
 
     def finite(self) -> bool:
         """Return whether x and P are finite and P's diagonal positive (health().finite, cheaply)."""
@@ -496,6 +534,7 @@ class ExtendedKalmanFilter:
         x, P = self._x, self._P
         model, max_step = self.settings.model, self.settings.max_step_s
         steps = self._steps
+        bias = self._tilt_bias
         while t_to - t > TIME_EPS_S:
             i = bisect.bisect_right(times, t + TIME_EPS_S) - 1  # the input acting from t on
             u = self._u_values[i]
@@ -508,7 +547,7 @@ class ExtendedKalmanFilter:
                     h = h / math.ceil(h / max_step - 1e-12)
                 cached = steps.get((round(h / _STEP_GRID_S), known))
                 coefficients, Q = cached if cached is not None else self._step(h, known)
-                x, F = transition(x, u, model, coefficients, wrap_yaw=True)
+                x, F = transition(x, u, model, coefficients, wrap_yaw=True, tilt_bias_rad=bias)
                 P = predict_covariance(P, F, Q)
                 t = seg_end if seg_end - (t + h) <= TIME_EPS_S else t + h
         self._t, self._x, self._P = t_to, x, P

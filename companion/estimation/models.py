@@ -175,13 +175,16 @@ def transition(
     coefficients: StepCoefficients,
     *,
     wrap_yaw: bool = False,
+    tilt_bias_rad: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[FloatArray, FloatArray]:
     """Return (x after a step of ``coefficients.h_s`` with u held, F = its Jacobian in x), (n,), (n, n).
 
     eq. 2 exactly; eq. 1 by trapezoids on thrust, Crank-Nicolson on drag (see the module docstring).
     The yaw reference is taken the short way round from the current yaw, as in eq. 2's wrapped error.
     ``model`` must be the one ``coefficients`` were made for (step_coefficients). ``wrap_yaw`` wraps the
-    new yaw into [-pi, pi) (F is unchanged: the wrap has slope 1).
+    new yaw into [-pi, pi) (F is unchanged: the wrap has slope 1). ``tilt_bias_rad`` (roll, pitch) is how
+    far the autopilot's attitude, which the Euler states follow, stands off the true one (see
+    :mod:`companion.estimation.tilt_bias`): eq. 1's thrust acts along the Euler states less that bias.
     """
     n = x.shape[0]
     xs = x.tolist()
@@ -196,18 +199,20 @@ def transition(
     r1 = a11r * r0 + a12r * rd0 + g1r * r_ref
     p1 = a11p * p0 + a12p * pd0 + g1p * p_ref
     y1 = a11y * y0 + a12y * yd0 + g1y * y_ref
+    br, bp = tilt_bias_rad
 
     # eq. 1's thrust axis R e3 at both ends of the step and its Jacobian J in (roll, pitch, yaw), written
-    # out (thrust_axis_and_jacobian's formulas; d/dyaw of the x, y components is -t_y, t_x).
-    cr, sr = math.cos(r0), math.sin(r0)
-    cp, sp = math.cos(p0), math.sin(p0)
+    # out (thrust_axis_and_jacobian's formulas; d/dyaw of the x, y components is -t_y, t_x), at the true
+    # attitude (the bias is a constant offset of the states: J is the derivative in them as well).
+    cr, sr = math.cos(r0 - br), math.sin(r0 - br)
+    cp, sp = math.cos(p0 - bp), math.sin(p0 - bp)
     cy, sy = math.cos(y0), math.sin(y0)
     crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
     t0x, t0y, t0z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp
     j00, j01, j10, j11 = sy * cr - cy * srsp, cy * crcp, -cy * cr - sy * srsp, sy * crcp
     j20, j21 = -sr * cp, -crsp
-    cr, sr = math.cos(r1), math.sin(r1)
-    cp, sp = math.cos(p1), math.sin(p1)
+    cr, sr = math.cos(r1 - br), math.sin(r1 - br)
+    cp, sp = math.cos(p1 - bp), math.sin(p1 - bp)
     cy, sy = math.cos(y1), math.sin(y1)
     crsp, srsp, crcp = cr * sp, sr * sp, cr * cp
     t1x, t1y, t1z = sy * sr + cy * crsp, -cy * sr + sy * crsp, crcp

@@ -34,7 +34,7 @@ from companion.messages import AttitudeSample, ImuSample, PositionFix
 from companion.missions import load_and_plan, mission_plan
 from companion.sim.scenarios import Scenario, load_scenario
 from companion.sim.vehicle import SimulatedVehicle, VehicleSimConfig
-from companion.state import POS
+from companion.state import EUL, POS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -54,6 +54,8 @@ class PipelineTiming:
     range_sigma_per_m2: float = 0.0022
     #: Where the camera is (ENU, m): fixes get their range-dependent noise from it; it looks straight down.
     camera_position_m: tuple[float, float, float] = (1.0, 1.0, 4.0)
+    #: The marker pose's attitude noise per axis, rad (the synthetic camera measured 0.16-0.45 deg).
+    attitude_sigma_rad: float = math.radians(0.3)
     #: A tick runs late by up to ``tick_lateness_s`` (uniform); one in ``late_fraction`` by up to
     #: ``late_s`` more (the same run measured lateness p90 5.7 ms, p99 13 ms); and at a tick with
     #: probability ``stall_probability`` the process stalls for up to ``stall_s`` (a host stall, or the
@@ -80,7 +82,8 @@ class FlightSimResult:
     outcome: str
     events: list[tuple[float, str]]
     #: Per tick (numpy arrays): t, state, setpoint kind, true, estimated and reference position (ENU),
-    #: commanded roll/pitch, hover-thrust estimate, whether the core judged the vehicle airborne.
+    #: commanded roll/pitch, hover-thrust estimate, whether the core judged the vehicle airborne, the
+    #: autopilot's tilt error (its roll, pitch less the true ones, FLU) and the core's estimate of it.
     trace: dict[str, Any] = field(default_factory=dict)
 
     def first(self, text: str) -> float | None:
@@ -108,7 +111,9 @@ class _Camera:
     def _dropped(self, t_s: float) -> bool:
         return any(0.0 <= t_s - self.route_start_s - a < d for a, d in self.timing.dropouts)
 
-    def sample(self, t_s: float, p_true_enu: FloatArray) -> tuple[float, PositionFix] | None:
+    def sample(
+        self, t_s: float, p_true_enu: FloatArray, euler_true_enu: FloatArray
+    ) -> tuple[float, PositionFix] | None:
         """Return (arrival time, fix) when a frame is due at t_s (None too when the frame is dropped)."""
         if t_s + 1e-9 < self.next_s:
             return None
@@ -120,7 +125,14 @@ class _Camera:
         d = float(np.linalg.norm(p_true_enu - self.cam))
         sigmas = np.array([tm.lateral_sigma_per_m * d] * 2 + [tm.range_sigma_per_m2 * d * d])
         p = p_true_enu + sigmas * self.rng.standard_normal(3)
-        fix = PositionFix(t_s=t_s, position_m=p, covariance_m2=np.diag(sigmas**2), frame_seq=self.seq)
+        euler = euler_true_enu + tm.attitude_sigma_rad * self.rng.standard_normal(3)
+        fix = PositionFix(
+            t_s=t_s,
+            position_m=p,
+            covariance_m2=np.diag(sigmas**2),
+            attitude_wxyz=frames.quaternion_from_euler(euler),
+            frame_seq=self.seq,
+        )
         lo, hi = tm.fix_latency_s
         return t_s + self.rng.uniform(lo, hi), fix
 
@@ -186,7 +198,7 @@ class FlightSim:
             v.step(self.physics_dt_s)
             for msg in v.due_messages():
                 self._send_down(v.t_s, msg, self.timing.downlink_delay_s)
-            shot = self.camera.sample(v.t_s, self._true_position_enu())
+            shot = self.camera.sample(v.t_s, self._true_position_enu(), frames.euler_ned_to_enu(v.x[EUL]))
             if shot is not None:
                 self._n += 1
                 heapq.heappush(self._down, (shot[0], self._n, shot[1]))
@@ -230,9 +242,20 @@ class FlightSim:
         commands: list[Any] = [LoadPlan(self.plan)]
         started = False
         reached = False
-        trace: dict[str, list[Any]] = {
-            k: [] for k in ("t", "state", "kind", "true", "est", "ref", "cmd", "hover", "airborne")
-        }
+        names = (
+            "t",
+            "state",
+            "kind",
+            "true",
+            "est",
+            "ref",
+            "cmd",
+            "hover",
+            "airborne",
+            "tilt_error",
+            "tilt_bias",
+        )
+        trace: dict[str, list[Any]] = {k: [] for k in names}
         k = 0
         t_prev = -math.inf
         while True:
@@ -287,6 +310,11 @@ class FlightSim:
             )
             trace["hover"].append(self.core.hover.hover_thrust)
             trace["airborne"].append(self.core.airborne)
+            # The autopilot's tilt error (FRD roll, pitch -> FLU) and the core's estimate of it.
+            e = self.vehicle.attitude_error.value_rad
+            trace["tilt_error"].append((float(e[0]), -float(e[1])))
+            ekf = self.core.ekf
+            trace["tilt_bias"].append(ekf.tilt_bias_rad if ekf is not None else (math.nan, math.nan))
             if state is FlightState.ROUTE:
                 if not reached:
                     self.camera.route_start_s = t
