@@ -99,6 +99,10 @@ class FlightParams:
     lift_off_height_m: float = 0.1
     #: The hover-thrust estimator learns only this far above the take-off point, m (PX4: 1 m).
     hte_min_height_m: float = 0.5
+    #: The hover-thrust estimator takes an IMU sample only while it is at most this old, s: it pairs the
+    #: sample with the thrust acting at the sample's time, and a starved receive path (IMU 100-340 ms old
+    #: on real PX4) paired with a climb's thrust ramp taught it 0.62 for a true 0.49.
+    hte_max_imu_age_s: float = 0.1
     #: Zero-velocity update noise while landed, m/s per axis (0: no zero-velocity updates).
     zero_velocity_sigma_m_s: float = 0.05
     #: Coasting: once no camera fix has been accepted for this long, s (0: never), the disturbance estimate
@@ -193,6 +197,10 @@ class FlightCore:
         self._disturbance_seen: deque[tuple[float, FloatArray]] = deque()
         #: The newest accepted fix's time when the disturbance last coasted (once per pause).
         self._coasted_after_fix_s = -math.inf
+        #: (time, normalised thrust) of the recent setpoints: the thrust an IMU sample was taken under.
+        self._thrust_sent: deque[tuple[float, float]] = deque(maxlen=128)
+        #: IMU samples the hover-thrust estimator skipped as too old (hte_max_imu_age_s).
+        self.hte_stale_imu = 0
         self.tilt_bias: TiltBiasEstimator | None = (
             TiltBiasEstimator(params.tilt_bias) if params.tilt_bias is not None else None
         )
@@ -235,8 +243,17 @@ class FlightCore:
         kind, cmd, ref = self._setpoint(t, decision, state, ap)
         norm = math.nan if cmd is None else self.thrust_map().normalise(cmd.thrust_n)
         self._record_input(t, cmd, norm, ap)
-        self._update_hover_thrust(norm, state, inp.imu, ap)
+        if math.isfinite(norm):
+            self._thrust_sent.append((t, norm))
+        self._update_hover_thrust(t, state, inp.imu, ap)
         return TickOutput(decision, kind, state, cmd, norm, ref, problem, health, tuple(notes))
+
+    def _thrust_at(self, t_s: float) -> float:
+        """Return the normalised thrust of the newest setpoint issued at or before t_s (NaN if none kept)."""
+        for t_sent, norm in reversed(self._thrust_sent):
+            if t_sent <= t_s:
+                return norm
+        return math.nan
 
     def thrust_map(self) -> ThrustMap:
         """Return the thrust map with the current hover-thrust estimate."""
@@ -515,16 +532,24 @@ class FlightCore:
         ekf.set_input(t, self.hold_input(euler), known=False)
 
     def _update_hover_thrust(
-        self, norm: float, state: VehicleState | None, imu: ImuSample | None, ap: AutopilotStatus
+        self, t: float, state: VehicleState | None, imu: ImuSample | None, ap: AutopilotStatus
     ) -> None:
-        """Refine the hover thrust from the IMU's vertical acceleration while we command the thrust, in the
-        air only (PX4's rule: on the ground the estimator would learn the ground's support)."""
+        """Refine the hover thrust from the IMU's vertical acceleration against the thrust we commanded when
+        it was measured, in the air only (PX4's rule: on the ground the estimator would learn the ground's
+        support) and from fresh samples only."""
         p = self.params
-        if not p.hte_enabled or imu is None or state is None or not math.isfinite(norm):
+        if not p.hte_enabled or imu is None or state is None:
             return
         if ap.mode != MODE_OFFBOARD or ap.landed or not self._airborne:
             return
         if self._height_above_ground(state) < p.hte_min_height_m:
+            return
+        if t - imu.t_s > p.hte_max_imu_age_s:
+            self.hte_stale_imu += 1
+            return
+        # The thrust acting when the sample was taken: commanded the model's delay earlier (the EKF's rule).
+        norm = self._thrust_at(imu.t_s - p.ekf.model.attitude.delay_s)
+        if not math.isfinite(norm):
             return
         R = frames.rotation_matrix_from_euler(state.euler_rad)
         accel_up = float((R @ imu.specific_force_flu_m_s2)[2]) - p.ekf.model.gravity_m_s2

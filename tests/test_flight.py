@@ -113,6 +113,21 @@ def test_that_the_hover_thrust_estimate_learns_nothing_on_the_ground_and_the_tru
     assert abs(float(tr["hover"][-200]) - 0.5) < 0.02  # learnt on the route
 
 
+@pytest.mark.slow
+def test_that_the_hover_thrust_estimate_learns_nothing_from_stale_imu_samples() -> None:
+    # Real PX4 with the daemon starved of CPU: IMU samples 100-340 ms old, paired with the thrust of a
+    # climb's ramp, taught the estimator 0.62 for a true 0.49; the vehicle climbed out of the camera's view.
+    # Telemetry 120-250 ms late all the way: whatever it learns must not come from those samples.
+    late = PipelineTiming(downlink_delay_s=(0.12, 0.25))
+    r = fly("sih-quad", SHORT_HOP, seed=1, config_path=SITL_CONFIG, timing=late, stop_at_route=True)
+    assert r.reached_route, r.outcome
+    assert np.all(r.trace["hover"] == 0.49)  # the configured value, untouched
+    # With fresh samples it learns, and stays near the truth through the same take-off.
+    r = fly("sih-quad", SHORT_HOP, seed=1, config_path=SITL_CONFIG, stop_at_route=True)
+    air = r.trace["hover"][r.trace["airborne"]]
+    assert np.any(air != 0.49) and float(np.max(np.abs(air - 0.49))) < 0.04
+
+
 def _status(mode: str, armed: bool, landed: bool) -> AutopilotStatus:
     return AutopilotStatus(link_ok=True, mode=mode, armed=armed, landed=landed)
 

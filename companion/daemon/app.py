@@ -684,6 +684,7 @@ class Daemon:
                 "fix_age_s": None if health is None else round(health.last_fix_age_s, 3),
                 "health": None if health is None else {k: v for k, v in asdict(health).items()},
                 "hover_thrust": self.core.hover.hover_thrust,
+                "hover_thrust_stale_imu": self.core.hte_stale_imu,
                 "states": None if self.ekf is None else self.ekf.n,
                 "resets": self.core.estimator_resets,
                 "airborne": self.core.airborne,
