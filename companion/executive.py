@@ -126,6 +126,9 @@ class Observation:
     #: Why the daemon's own loop cannot keep its rate ("" when it can): a starved CPU lands on purpose,
     #: named as what it is, before it turns into stale telemetry and a lost estimate.
     cpu_problem: str = ""
+    #: How the loop is short of CPU without being starved ("" when it is not): flown on, but a failsafe
+    #: that follows names it beside its own reason (stale telemetry is then likely our own backlog).
+    cpu_note: str = ""
 
 
 @dataclass(frozen=True)
@@ -311,6 +314,8 @@ def step(
         s = replace(s, flight=flight, since_s=t, reason=reason, last_request=None, **changes)  # type: ignore[arg-type]
 
     def failsafe(reason: str) -> None:
+        if obs.cpu_note and not obs.cpu_problem:
+            reason = f"{reason}; {obs.cpu_note}"
         if params.failsafe_action is FailsafeAction.LAND:
             hold = _hold(t, obs.position_m, obs.yaw_rad) if obs.position_m is not None else s.reference
             go(FlightState.LANDING, f"failsafe ({reason}): land", reference=hold)

@@ -144,6 +144,8 @@ class TickInput:
     commands: tuple[Command, ...] = ()
     #: The shell's verdict on its own loop ("" when it keeps its rate): see Observation.cpu_problem.
     cpu_problem: str = ""
+    #: The shell's note that its loop is short of CPU, short of starvation: see Observation.cpu_note.
+    cpu_note: str = ""
 
 
 @dataclass(frozen=True)
@@ -236,6 +238,7 @@ class FlightCore:
             position_m=None if state is None else state.position_m,
             yaw_rad=0.0 if state is None else float(state.euler_rad[2]),
             cpu_problem=inp.cpu_problem,
+            cpu_note=inp.cpu_note,
         )
         self.executive, decision = step(self.executive, obs, inp.commands, self.params.executive)
         if decision.reset_controller:

@@ -346,6 +346,56 @@ def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> Non
     assert run([(0.035, 0)] * 100) == ""  # not judged before ~2 s of ticks
 
 
+def test_that_a_loop_short_of_cpu_is_noted_but_a_busy_one_is_not() -> None:
+    from companion.daemon.clock import Tick
+
+    def run(ticks: list[tuple[int, float]]) -> str:
+        stats = LoopStats()
+        for k, (skipped, work_s) in enumerate(ticks):
+            stats.record(Tick(k, k * 0.01, k * 0.01 + 0.001, 0.001, skipped))
+            stats.record_work(work_s)
+        return stats.shortage()
+
+    assert run([(0, 0.004)] * 180 + [(0, 0.009)] * 20) == ""  # a completed PX4 flight's worst 2 s
+    assert run([(0, 0.006)] * 160 + [(0, 0.023)] * 40) == (
+        "daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms"
+    )
+    assert run([(0, 0.002)] * 170 + [(1, 0.002)] * 30).startswith("daemon short of CPU: 30 of 230 ticks")
+    assert run([(0, 0.023)] * 100) == ""  # not judged before ~2 s of ticks
+
+
+def test_that_a_failsafe_names_a_loop_short_of_cpu_beside_its_own_reason() -> None:
+    from dataclasses import replace
+
+    from companion.executive import ExecutiveState, FlightState, Observation, Plan, step
+    from companion.planning.reference import HoverReference
+
+    plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 10.0))
+    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
+    obs = Observation(
+        t_s=1.0,
+        link_ok=True,
+        vehicle_mode="OFFBOARD",
+        armed=True,
+        landed=False,
+        estimator_ok=False,
+        estimator_problem="autopilot attitude stale (0.51 s old)",
+        fix_age_s=0.05,
+        position_m=np.array([0.0, 0.0, 1.0]),
+        cpu_note="daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms",
+    )
+    state, decision = step(state, obs)
+    assert state.flight is FlightState.LANDING
+    assert decision.events[-1].endswith(
+        "failsafe (estimator unhealthy (autopilot attitude stale (0.51 s old)); "
+        "daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms): land"
+    )
+    # Without the note the reason is the estimator's alone.
+    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
+    _, decision = step(state, replace(obs, cpu_note=""))
+    assert decision.events[-1].endswith("(autopilot attitude stale (0.51 s old))): land")
+
+
 def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:
     from companion.executive import (
         ENGAGED,

@@ -113,6 +113,8 @@ class Daemon:
         self._starvation_countdown = 0
         self._truth_euler: tuple[object, tuple[float, ...]] = (None, ())
         self._starved = ""
+        #: The loop is short of CPU, short of starvation (LoopStats.shortage): named beside a failsafe.
+        self._shortage = ""
         check_paths(config)  # a clear ConfigError now rather than a traceback from the first write
         local = MonotonicClock(spin_window_s=config.daemon.timer_spin_ms / 1000.0)
         self.vehicle_clock = VehicleClock(local=local) if config.daemon.clock == "vehicle" else None
@@ -287,6 +289,7 @@ class Daemon:
             self._starvation_countdown = 10
             ex = self.config.executive
             self._starved = self.loop_stats.starvation(ex.starved_skipped_fraction, ex.starved_late_p90_s)
+            self._shortage = self.loop_stats.shortage()
         return self._starved
 
     def _tick(self, now: float, due: float, lateness_s: float) -> Decision:
@@ -310,6 +313,7 @@ class Daemon:
                 imu=self.link.imu.take(),
                 commands=commands,
                 cpu_problem=self._starvation(),
+                cpu_note=self._shortage,
             )
         )
         decision = out.decision

@@ -174,6 +174,27 @@ class LoopStats:
             )
         return ""
 
+    def shortage(self, skipped_fraction: float = 0.1, work_p90_s: float = 0.01) -> str:
+        """Return how the loop is short of CPU over its most recent ~2 s, short of starvation ("" when it
+        is not): more than ``skipped_fraction`` of the ticks skipped, or the tick's own work (wall time: it
+        waits for the GIL behind the vision thread and the receive path) over ``work_p90_s`` (the 10 ms
+        period) at p90. Flown on, but a failsafe that follows says so: on real PX4 a daemon with tick work
+        p90 23 ms landed on "autopilot attitude stale", which its own backlog had made (flights that
+        completed the day before: p90 7 ms over the flight, 9-12 ms in their worst 2 s)."""
+        recent = self._recent
+        if len(recent) < recent.maxlen:  # type: ignore[operator]
+            return ""
+        skipped = sum(recent)
+        fraction = skipped / (skipped + len(recent))
+        work = sorted(list(self._work)[-len(recent) :])
+        p90 = work[int(0.9 * (len(work) - 1))] if work else 0.0
+        if fraction > skipped_fraction or p90 > work_p90_s:
+            return (
+                f"daemon short of CPU: {skipped} of {skipped + len(recent)} ticks skipped, "
+                f"tick work p90 {p90 * 1000:.1f} ms"
+            )
+        return ""
+
     def record_work(self, seconds: float) -> None:
         """Count the time one tick's work took."""
         self._work.append(seconds)
