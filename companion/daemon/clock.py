@@ -155,23 +155,28 @@ class LoopStats:
         if tick.lateness_s > self.late_threshold_s:
             self.late += 1
 
+    def _recent_window(self, values: deque[float]) -> tuple[int, int, float] | None:
+        """Return (ticks skipped, ticks due, p90 of ``values`` over the ticks run) of the most recent ~2 s,
+        or None before that much has run."""
+        recent = self._recent
+        if len(recent) < recent.maxlen:  # type: ignore[operator]
+            return None
+        skipped = sum(recent)
+        window = sorted(list(values)[-len(recent) :])
+        p90 = window[int(0.9 * (len(window) - 1))] if window else 0.0
+        return skipped, skipped + len(recent), p90
+
     def starvation(self, max_skipped_fraction: float = 0.75, max_late_p90_s: float = 0.03) -> str:
         """Return why the loop is starved of CPU over its most recent ~2 s ("" when it is not): too many
         ticks skipped, or most ticks running late. A host stall of 0.1 s alone does neither, nor does a busy
         machine where the law still runs at 80 Hz with ticks 8 ms late (flown fine; CI saw it and landed
         when the bounds were 25 % and 8 ms)."""
-        recent = self._recent
-        if len(recent) < recent.maxlen:  # type: ignore[operator]
+        window = self._recent_window(self._lateness)
+        if window is None:
             return ""
-        skipped = sum(recent)
-        fraction = skipped / (skipped + len(recent))
-        late = sorted(list(self._lateness)[-len(recent) :])
-        p90 = late[int(0.9 * (len(late) - 1))]
-        if fraction > max_skipped_fraction or p90 > max_late_p90_s:
-            return (
-                f"CPU starvation: {skipped} of {skipped + len(recent)} ticks skipped, "
-                f"lateness p90 {p90 * 1000:.1f} ms"
-            )
+        skipped, due, p90 = window
+        if skipped / due > max_skipped_fraction or p90 > max_late_p90_s:
+            return f"CPU starvation: {skipped} of {due} ticks skipped, lateness p90 {p90 * 1000:.1f} ms"
         return ""
 
     def shortage(self, skipped_fraction: float = 0.1, work_p90_s: float = 0.01) -> str:
@@ -181,18 +186,12 @@ class LoopStats:
         period) at p90. Flown on, but a failsafe that follows says so: on real PX4 a daemon with tick work
         p90 23 ms landed on "autopilot attitude stale", which its own backlog had made (flights that
         completed the day before: p90 7 ms over the flight, 9-12 ms in their worst 2 s)."""
-        recent = self._recent
-        if len(recent) < recent.maxlen:  # type: ignore[operator]
+        window = self._recent_window(self._work)
+        if window is None:
             return ""
-        skipped = sum(recent)
-        fraction = skipped / (skipped + len(recent))
-        work = sorted(list(self._work)[-len(recent) :])
-        p90 = work[int(0.9 * (len(work) - 1))] if work else 0.0
-        if fraction > skipped_fraction or p90 > work_p90_s:
-            return (
-                f"daemon short of CPU: {skipped} of {skipped + len(recent)} ticks skipped, "
-                f"tick work p90 {p90 * 1000:.1f} ms"
-            )
+        skipped, due, p90 = window
+        if skipped / due > skipped_fraction or p90 > work_p90_s:
+            return f"daemon short of CPU: {skipped} of {due} ticks skipped, tick work p90 {p90 * 1000:.1f} ms"
         return ""
 
     def record_work(self, seconds: float) -> None:
