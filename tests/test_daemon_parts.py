@@ -364,64 +364,50 @@ def test_that_a_loop_short_of_cpu_is_noted_but_a_busy_one_is_not() -> None:
     assert run([(0, 0.023)] * 100) == ""  # not judged before ~2 s of ticks
 
 
-def test_that_a_failsafe_names_a_loop_short_of_cpu_beside_its_own_reason() -> None:
-    from dataclasses import replace
-
-    from companion.executive import ExecutiveState, FlightState, Observation, Plan, step
+def _step_on_route(**observed: Any) -> tuple[Any, Any]:
+    """Return (state, decision) of one executive step on a hover route in OFFBOARD, a fresh fix and a fit
+    estimate unless ``observed`` (Observation fields) says otherwise."""
+    from companion.executive import ENGAGED, ExecutiveState, FlightState, Observation, Plan, step
     from companion.planning.reference import HoverReference
 
     plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 10.0))
     state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
-    obs = Observation(
-        t_s=1.0,
-        link_ok=True,
-        vehicle_mode="OFFBOARD",
-        armed=True,
-        landed=False,
-        estimator_ok=False,
-        estimator_problem="autopilot attitude stale (0.51 s old)",
-        fix_age_s=0.05,
-        position_m=np.array([0.0, 0.0, 1.0]),
-        cpu_note="daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms",
-    )
-    state, decision = step(state, obs)
+    assert state.flight in ENGAGED
+    fields: dict[str, Any] = {
+        "t_s": 1.0,
+        "link_ok": True,
+        "vehicle_mode": "OFFBOARD",
+        "armed": True,
+        "landed": False,
+        "estimator_ok": True,
+        "fix_age_s": 0.05,
+        "position_m": np.array([0.0, 0.0, 1.0]),
+    }
+    return step(state, Observation(**(fields | observed)))
+
+
+def test_that_a_failsafe_names_a_loop_short_of_cpu_beside_its_own_reason() -> None:
+    from companion.executive import FlightState
+
+    stale = {"estimator_ok": False, "estimator_problem": "autopilot attitude stale (0.51 s old)"}
+    note = "daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms"
+    state, decision = _step_on_route(**stale, cpu_note=note)
     assert state.flight is FlightState.LANDING
     assert decision.events[-1].endswith(
         "failsafe (estimator unhealthy (autopilot attitude stale (0.51 s old)); "
         "daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms): land"
     )
     # Without the note the reason is the estimator's alone.
-    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
-    _, decision = step(state, replace(obs, cpu_note=""))
+    _, decision = _step_on_route(**stale)
     assert decision.events[-1].endswith("(autopilot attitude stale (0.51 s old))): land")
 
 
 def test_that_the_executive_lands_on_purpose_when_the_cpu_is_starved() -> None:
-    from companion.executive import (
-        ENGAGED,
-        ExecutiveState,
-        FlightState,
-        Observation,
-        Plan,
-        step,
-    )
-    from companion.planning.reference import HoverReference
+    from companion.executive import FlightState
 
-    plan = Plan("p", HoverReference((0.0, 0.0, 1.0), 10.0))
-    state = ExecutiveState(flight=FlightState.ROUTE, plan=plan, flying=plan)
-    assert state.flight in ENGAGED
-    obs = Observation(
-        t_s=1.0,
-        link_ok=True,
-        vehicle_mode="OFFBOARD",
-        armed=True,
-        landed=False,
-        estimator_ok=True,
-        fix_age_s=0.05,
-        position_m=np.array([0.0, 0.0, 1.0]),
-        cpu_problem="CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms",
+    state, decision = _step_on_route(
+        cpu_problem="CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms"
     )
-    state, decision = step(state, obs)
     assert state.flight is FlightState.LANDING
     assert decision.events[-1].endswith(
         "failsafe (CPU starvation: 150 of 350 ticks skipped, lateness p90 3.0 ms): land"
