@@ -224,6 +224,17 @@ def quaternion_from_euler(euler_rad: npt.ArrayLike) -> FloatArray:
 
 def euler_from_quaternion(q: npt.ArrayLike) -> FloatArray:
     """Return (roll, pitch, yaw) in rad of a wxyz quaternion (need not be exactly unit)."""
+    if np.shape(q) == (4,):
+        w, x, y, z = np.asarray(q, dtype=np.float64).tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / n, x / n, y / n, z / n
+        return np.array(
+            (
+                math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+                math.asin(min(max(2.0 * (w * y - z * x), -1.0), 1.0)),
+                math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+            )
+        )
     qq = np.asarray(q, dtype=np.float64)
     qq = qq / np.linalg.norm(qq, axis=-1, keepdims=True)
     w, x, y, z = qq[..., 0], qq[..., 1], qq[..., 2], qq[..., 3]
@@ -259,10 +270,30 @@ def quaternion_enu_to_ned(q_enu_flu: npt.ArrayLike) -> FloatArray:
 
 def quaternion_ned_to_enu(q_ned_frd: npt.ArrayLike) -> FloatArray:
     """Return the attitude of FLU in ENU (wxyz) from the attitude of FRD in NED (wxyz)."""
+    if np.shape(q_ned_frd) == (4,):
+        # conj(Q_NED_ENU) ⊗ q ⊗ conj(Q_FLU_FRD) written out: one telemetry sample at 100 Hz costs
+        # ~2 us this way against ~40 us through the stacked products.
+        w, x, y, z = np.asarray(q_ned_frd, dtype=np.float64).tolist()
+        qw, qx, qy, qz = -(w + z), -(x + y), y - x, z - w
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        k = (-1.0 if qw < 0.0 else 1.0) / n
+        return np.array((qw * k, qx * k, qy * k, qz * k))
     q_enu_ned = quaternion_conjugate(Q_NED_ENU)
     q_frd_flu = quaternion_conjugate(Q_FLU_FRD)
     q = quaternion_multiply(quaternion_multiply(q_enu_ned, q_ned_frd), q_frd_flu)
     return quaternion_normalise(q)
+
+
+def quaternion_rotated_by_body_rates(
+    q_wxyz: npt.ArrayLike, body_rates_rad_s: npt.ArrayLike, dt_s: float
+) -> FloatArray:
+    """Return the attitude (wxyz) after turning at constant body rates (rad/s, body axes) for dt_s."""
+    w = np.asarray(body_rates_rad_s, dtype=np.float64) * dt_s
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.asarray(q_wxyz, dtype=np.float64).copy()
+    turn = np.concatenate([[math.cos(0.5 * angle)], math.sin(0.5 * angle) * w / angle])
+    return quaternion_normalise(quaternion_multiply(q_wxyz, turn))  # body rates turn on the right
 
 
 def quaternion_angle_between(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:

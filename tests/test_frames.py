@@ -135,3 +135,18 @@ def test_that_functions_accept_stacks() -> None:
     assert q.shape == (2, 4)
     assert frames.rotation_matrix_from_euler(e).shape == (2, 3, 3)
     assert np.allclose(frames.euler_from_quaternion(q), e)
+
+
+quaternion = arrays(np.float64, 4, elements=st.floats(-1.0, 1.0, allow_nan=False)).filter(
+    lambda q: float(np.linalg.norm(q)) > 1e-3
+)
+
+
+@given(quaternion)
+def test_that_one_quaternion_converts_as_a_stack_of_them_does(q: np.ndarray) -> None:
+    # A single sample takes a scalar shortcut (telemetry at 100 Hz); it must be the stacked products exactly.
+    stack = np.stack([q, q])
+    assert np.allclose(frames.quaternion_ned_to_enu(q), frames.quaternion_ned_to_enu(stack)[0], atol=1e-12)
+    one_as_list = frames.quaternion_ned_to_enu(list(q))
+    assert np.allclose(one_as_list, frames.quaternion_ned_to_enu(stack)[1], atol=1e-12)
+    assert np.allclose(frames.euler_from_quaternion(q), frames.euler_from_quaternion(stack)[0], atol=1e-12)
