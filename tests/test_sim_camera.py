@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from companion.sim.camera import SyntheticCamera
 from tests.vision_fixtures import CAMERA_Z_M, external_config, pose_at_range
@@ -66,3 +67,29 @@ def test_that_the_camera_process_draws_the_vehicle_where_it_is_at_capture_or_dra
     assert pose_at_capture(truth, 10.0 + MAX_TRUTH_AGE_S + 1e-3) is None
     assert pose_at_capture(truth, 10.3) is None
     assert pose_at_capture(None, 10.0) is None
+
+
+def test_that_the_camera_process_draws_the_attitude_turned_on_to_the_capture_time() -> None:
+    # SIH's truth comes at 25 Hz: a roll of 0.5 rad/s held for 40 ms is 1.1 deg the frame's marker would
+    # show that the vehicle did not have, read by the daemon as PX4's tilt error.
+    from companion import frames
+    from companion.link.telemetry import GroundTruth
+    from companion.sim.camera_sim import pose_at_capture
+
+    euler0 = np.array([0.10, -0.05, 0.3])
+    truth = GroundTruth(
+        t_s=10.0,
+        position_m=np.zeros(3),
+        velocity_m_s=np.zeros(3),
+        attitude_wxyz=frames.quaternion_from_euler(euler0),
+        body_rates_rad_s=np.array([0.5, 0.0, 0.0]),
+        latitude_deg=0.0,
+        longitude_deg=0.0,
+        altitude_m=0.0,
+    )
+    pose = pose_at_capture(truth, 10.04)
+    assert pose is not None
+    e = frames.euler_from_quaternion(pose[1])
+    # A body roll rate with pitch -0.05 rad: the Euler roll rate is 0.5 rad/s to within 0.2 %.
+    assert e[0] - euler0[0] == pytest.approx(0.5 * 0.04, rel=0.01)
+    assert abs(e[1] - euler0[1]) < 1e-3 and abs(e[2] - euler0[2]) < 2e-3

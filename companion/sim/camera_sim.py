@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion import frames
 from companion.config import Config, TruthConfig
 from companion.link.telemetry import GroundTruth
 from companion.link.transport import parse_connection
@@ -31,20 +32,25 @@ from companion.log import get_logger
 from companion.sim.camera import SyntheticCamera
 from companion.vision.ipc import encode_frame
 
-#: The truth used for a frame may be at most this old, s; it is extrapolated by its velocity to the capture
-#: time. Older: no frame. The vehicle's truth comes at ~100 Hz; when it stops (the simulator stalled, the
-#: vehicle stopped streaming), the scene at the capture time is not known, and a frame drawn from the last
-#: truth but stamped now would put the vehicle where it was (0.1 m behind after a 0.3 s stall at 0.4 m/s).
+#: The truth used for a frame may be at most this old, s; it is extrapolated to the capture time (position by
+#: its velocity, attitude by its body rates). Older: no frame. The vehicle's truth comes at ~100 Hz; when it
+#: stops (the simulator stalled, the vehicle stopped streaming), the scene at the capture time is not known,
+#: and a frame drawn from the last truth but stamped now would put the vehicle where it was (0.1 m behind
+#: after a 0.3 s stall at 0.4 m/s).
 MAX_TRUTH_AGE_S = 0.05
 
 
 def pose_at_capture(truth: GroundTruth | None, capture_s: float) -> tuple[np.ndarray, np.ndarray] | None:
     """Return the vehicle's (position ENU m, attitude wxyz) at the capture time: the truth extrapolated by
-    its velocity; None when the truth is older than MAX_TRUTH_AGE_S (the scene is not known: no frame)."""
+    its velocity and body rates; None when the truth is older than MAX_TRUTH_AGE_S (the scene is not known:
+    no frame)."""
     if truth is None or capture_s - truth.t_s > MAX_TRUTH_AGE_S:
         return None
     dt = max(capture_s - truth.t_s, 0.0)
-    return truth.position_m + truth.velocity_m_s * dt, truth.attitude_wxyz
+    # SIH sends its truth at 25 Hz: held, the attitude drawn is up to 40 ms old, 1.1 deg of roll in a
+    # corner at 0.5 rad/s, which the daemon would read as the autopilot's tilt error.
+    attitude = frames.quaternion_rotated_by_body_rates(truth.attitude_wxyz, truth.body_rates_rad_s, dt)
+    return truth.position_m + truth.velocity_m_s * dt, attitude
 
 
 @dataclass
