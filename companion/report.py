@@ -101,6 +101,12 @@ def make_report(log_dir: Path, out_dir: Path | None = None, *, settle_s: float =
     result["metrics_source"] = source
     result["rows"] = len(record.t_s)
     result.update(loop_figures(columns))
+    cpu = [e for e in events if e.get("event") == "cpu"]
+    if cpu:
+        # The daemon's own account of the flight's CPU (per thread and per loop section), written at close.
+        result["daemon_cpu_percent_flight"] = cpu[-1].get("percent_of_core")
+        result["daemon_cpu_threads_percent"] = cpu[-1].get("threads_percent_of_core")
+        result["daemon_cpu_sections_percent"] = cpu[-1].get("sections_percent_of_core")
     result = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()}
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     plot_flight(record, out, title=f"{result['scenario']} (errors from the {source})", has_truth=has_truth)

@@ -89,6 +89,11 @@ def test_that_companion_sim_flies_a_mission_lands_and_reports(tmp_path: Path) ->
     # processes take ~110 % of the two cores beside the daemon's ~75 %, and the daemon's loop waits for a core
     # now and then: p50 0.9-2.4 ms measured; alone on its Pi there is no simulator beside it.)
     assert metrics["latency_ms_median"] is not None and metrics["loop_jitter_p50_ms"] < 3.0
+    # The flight's CPU, by thread and loop section, as the daemon logged it at close and the figures print it.
+    assert metrics["daemon_cpu_percent_flight"] > 0.0
+    assert metrics["daemon_cpu_threads_percent"]["MainThread"] > 0.0
+    assert metrics["daemon_cpu_sections_percent"]["tick"] > 0.0
+    assert "cpu by part" in proc.stdout
     # The camera's marker attitude reaches the tilt-bias estimate in the air: this vehicle's autopilot has no
     # tilt error, so the estimate is the camera's noise averaged (0.45 deg per frame on these images).
     cols = read_table(flight / "flight.csv")

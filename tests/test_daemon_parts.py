@@ -7,6 +7,7 @@ import gc
 import itertools
 import socket
 import statistics
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ import pytest
 
 from companion.channels import DropOldestQueue, LatestMailbox
 from companion.daemon.clock import LoopStats, ManualClock, MonotonicClock, ticker
-from companion.daemon.cpu import GcPauses
+from companion.daemon.cpu import CpuMeter, GcPauses
 from companion.daemon.notify import Notifier
 
 
@@ -472,3 +473,27 @@ def test_that_gc_pauses_are_counted_per_generation_while_the_hook_is_installed()
         pauses.close()
     gc.collect()
     assert pauses.summary()["collections"][2] == s["collections"][2], "no counting after close()"
+
+
+def test_that_a_flights_cpu_is_split_by_thread_and_loop_section_from_a_snapshot() -> None:
+    meter = CpuMeter()
+    meter.add("tick", 1.0)  # before the snapshot: not this span's
+    before = meter.snapshot({"mavlink_receive": 2.0})
+
+    def spin() -> None:
+        t_end = time.thread_time() + 0.3
+        while time.thread_time() < t_end:
+            pass
+
+    worker = threading.Thread(target=spin, name="spinner")
+    worker.start()
+    time.sleep(0.05)  # the spinner alive when the span ends, and running beside an idle main thread
+    meter.add("tick", 0.01)
+    span = meter.since(before, {"mavlink_receive": 2.02})
+    worker.join()
+    assert span["span_s"] > 0.0 and span["cpu_s"] >= 0.0
+    sections = span["sections_percent_of_core"]
+    assert sections["tick"] == pytest.approx(100.0 * 0.01 / span["span_s"], rel=0.03)
+    assert sections["mavlink_receive"] == pytest.approx(100.0 * 0.02 / span["span_s"], rel=0.03)
+    threads = span["threads_percent_of_core"]
+    assert "spinner" in threads and "MainThread" in threads

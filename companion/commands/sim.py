@@ -184,4 +184,23 @@ def print_flight_figures(m: dict[str, Any], log_dir: Path | None) -> None:
         f"(median over the flight); autopilot attitude age when used median "
         f"{ms('attitude_age_ms_median')}, p90 {ms('attitude_age_ms_p90')}"
     )
+    parts = cpu_parts_line(m)
+    if parts:
+        print(f"  cpu by part  {parts}")
     print(f"  report       {log_dir} (xy.png, z.png, velocity.png, errors.png, metrics.json)")
+
+
+def cpu_parts_line(metrics: dict[str, Any]) -> str:
+    """Return the flight's CPU by thread and by loop section (percent of one core), or "" if not logged."""
+    threads = metrics.get("daemon_cpu_threads_percent") or {}
+    sections = metrics.get("daemon_cpu_sections_percent") or {}
+    if not threads and not sections:
+        return ""
+
+    def top(shares: dict[str, float]) -> str:
+        ranked = sorted(shares.items(), key=lambda kv: -kv[1])
+        return ", ".join(f"{k} {v:.1f}" for k, v in ranked if v >= 0.05)
+
+    total = metrics.get("daemon_cpu_percent_flight")
+    head = f"{total:.0f} % over the flight; " if isinstance(total, int | float) else ""
+    return f"{head}threads: {top(threads)}; loop sections: {top(sections)} (% of one core)"

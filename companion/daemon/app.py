@@ -36,7 +36,7 @@ from companion.config import Config, control_law, flight_params, to_builtins
 from companion.control.command import AttitudeThrustCommand
 from companion.daemon.clock import Clock, LoopStats, MonotonicClock, Ticker, VehicleClock, Wakeup
 from companion.daemon.control_socket import ControlServer
-from companion.daemon.cpu import CpuMeter, GcPauses
+from companion.daemon.cpu import CpuMeter, CpuSnapshot, GcPauses
 from companion.daemon.notify import Notifier
 from companion.daemon.preflight import check_paths
 from companion.daemon.store import StateStore
@@ -139,6 +139,7 @@ class Daemon:
         self.cpu = CpuMeter()
         self.gc_pauses = GcPauses()
         self._cpu_percent = math.nan
+        self._cpu_at_open: CpuSnapshot | None = None
         self.flight_log: FlightLogWriter | None = None
         self.latest = _Latest()
         self.previous_flight = self.store.load_flight()
@@ -414,6 +415,7 @@ class Daemon:
                 "cannot open the flight log; flying without it", directory=str(directory), error=str(exc)
             )
             return
+        self._cpu_at_open = self.cpu.snapshot(self._sections_timed_elsewhere())
         self.log.info("flight log opened", directory=str(directory))
 
     def _close_flight_log(self, reason: str, wait_s: float = 0.0) -> None:
@@ -422,6 +424,11 @@ class Daemon:
         if log is None:
             return
         self.flight_log = None
+        if self._cpu_at_open is not None:
+            # Where this flight's CPU went, kept with its log: the figure a Pi's budget is judged by.
+            spent = self.cpu.since(self._cpu_at_open, self._sections_timed_elsewhere())
+            log.event(self.clock.now(), "cpu", **spent)
+            self._cpu_at_open = None
         log.event(self.clock.now(), f"log closed: {reason}")
         log.close(timeout_s=wait_s)
         # A snapshot: rows and events still queued here are written by the log's thread before it closes.
@@ -725,12 +732,18 @@ class Daemon:
         out = self.cpu.summary()
         out["gc"] = self.gc_pauses.summary()
         sections = dict(out["loop_sections_cpu_s"])  # type: ignore[call-overload]
+        sections.update({k: round(v, 3) for k, v in self._sections_timed_elsewhere().items()})
+        out["loop_sections_cpu_s"] = sections
+        return out
+
+    def _sections_timed_elsewhere(self) -> dict[str, float]:
+        """Return the CPU seconds of the loop sections that the link and the truth receiver time."""
+        out: dict[str, float] = {}
         receive = getattr(self.link, "receive_cpu_s", None)
         if receive is not None:
-            sections["mavlink_receive"] = round(float(receive), 3)
+            out["mavlink_receive"] = float(receive)
         if self.truth is not None:
-            sections["truth_receive"] = round(self.truth.receive_cpu_s, 3)
-        out["loop_sections_cpu_s"] = sections
+            out["truth_receive"] = self.truth.receive_cpu_s
         return out
 
     def _status_line(self) -> str:

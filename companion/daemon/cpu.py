@@ -13,6 +13,7 @@ import os
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -77,6 +78,38 @@ class CpuMeter:
             "threads_cpu_s": {k: round(v, 3) for k, v in sorted(thread_cpu_s().items())},
             "loop_sections_cpu_s": {k: round(v, 3) for k, v in sorted(self.sections.items())},
         }
+
+    def snapshot(self, extra_sections: dict[str, float] | None = None) -> CpuSnapshot:
+        """Return the counters now (``extra_sections``: sections timed elsewhere, e.g. the link's receive)."""
+        sections = dict(self.sections)
+        sections.update(extra_sections or {})
+        return CpuSnapshot(time.monotonic(), process_cpu_s(), thread_cpu_s(), sections)
+
+    def since(self, before: CpuSnapshot, extra_sections: dict[str, float] | None = None) -> dict[str, object]:
+        """Return the CPU spent since ``before``, each as percent of one core: process, threads, sections."""
+        now = self.snapshot(extra_sections)
+        span = max(now.wall_s - before.wall_s, 1e-9)
+
+        def percent(after: dict[str, float], earlier: dict[str, float]) -> dict[str, float]:
+            return {k: round(100.0 * (v - earlier.get(k, 0.0)) / span, 2) for k, v in sorted(after.items())}
+
+        return {
+            "span_s": round(span, 3),
+            "cpu_s": round(now.cpu_s - before.cpu_s, 3),
+            "percent_of_core": round(100.0 * (now.cpu_s - before.cpu_s) / span, 1),
+            "threads_percent_of_core": percent(now.threads_cpu_s, before.threads_cpu_s),
+            "sections_percent_of_core": percent(now.sections_cpu_s, before.sections_cpu_s),
+        }
+
+
+@dataclass(frozen=True)
+class CpuSnapshot:
+    """The process's CPU counters at one moment: what :meth:`CpuMeter.since` measures a span from."""
+
+    wall_s: float
+    cpu_s: float
+    threads_cpu_s: dict[str, float]
+    sections_cpu_s: dict[str, float]
 
 
 class GcPauses:
