@@ -467,8 +467,17 @@ class EstimatorTiltBiasConfig(Section, frozen=True):
     #: Spread (standard deviation per axis) of the autopilot's tilt error, deg, and its 1/e time, s.
     wander_sigma_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 1.0
     wander_correlation_s: Positive = 3.0
-    #: Noise of the camera's roll and pitch per frame, deg.
+    #: Noise of the camera's roll and pitch per frame, deg (used for every frame while
+    #: ``pose_sigma_scale`` is 0).
     camera_sigma_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 0.4
+    #: Per frame, the noise is this times the pose fit's own rotation sigma, at least
+    #: ``min_camera_sigma_deg``: a marker's tilt is seen 10x better at the image's edge than face-on in its
+    #: centre. Measure it for your camera (README "State estimation"); 0: ``camera_sigma_deg`` throughout.
+    pose_sigma_scale: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
+    min_camera_sigma_deg: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 0.05
+    #: How far a frame's capture time may be off the autopilot's clock, ms: while the vehicle rotates the
+    #: camera's angle and PX4's, compared at that time, differ by the rate times this.
+    timing_sigma_ms: Annotated[float, msgspec.Meta(ge=0.0, le=500.0)] = 0.0
     #: Gate on a measurement's innovation, in its standard deviations (ten in a row that agree restart it).
     gate_sigma: Positive = 4.0
     #: A measured bias beyond this is refused outright, deg.
@@ -874,6 +883,9 @@ def tilt_bias_params(config: Config) -> TiltBiasParams | None:
         wander_sigma_rad=math.radians(b.wander_sigma_deg),
         wander_correlation_s=b.wander_correlation_s,
         camera_sigma_rad=math.radians(b.camera_sigma_deg),
+        pose_sigma_scale=b.pose_sigma_scale,
+        min_camera_sigma_rad=math.radians(b.min_camera_sigma_deg),
+        timing_sigma_s=b.timing_sigma_ms / 1000.0,
         gate_sigma=b.gate_sigma,
         max_rad=math.radians(b.max_deg),
     )

@@ -312,7 +312,7 @@ class FlightCore:
                     and m.attitude_wxyz is not None
                 ):
                     e = frames.euler_from_quaternion(m.attitude_wxyz)
-                    if tilt.add_camera(m.t_s, float(e[0]), float(e[1])):
+                    if tilt.add_camera(m.t_s, float(e[0]), float(e[1]), m.attitude_sigma_rad):
                         ekf.set_tilt_bias(*tilt.bias_rad)
         if ekf.position_resets != self.position_resets_seen:
             self.position_resets_seen = ekf.position_resets

@@ -8,6 +8,7 @@ autopilot sample), not when it arrived.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +29,9 @@ class PositionFix:
     attitude_wxyz: FloatArray | None = None
     marker_ids: tuple[int, ...] = ()
     reprojection_error_px: float = 0.0
+    #: Standard deviation of that attitude's worst-seen rotation axis from the pose fit (the Gauss-Newton
+    #: covariance of the rotation, not inflated), rad; NaN when the fix has no such figure.
+    attitude_sigma_rad: float = math.nan
     #: Frame sequence number of the camera frame this came from.
     frame_seq: int = -1
 

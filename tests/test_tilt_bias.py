@@ -127,3 +127,43 @@ def test_that_a_restart_forgets_the_bias() -> None:
     est, _ = _fly((1.0 * DEG, -0.6 * DEG), seconds=2.0, sigma_rad=0.3 * DEG)
     est.restart()
     assert est.bias_rad == (0.0, 0.0) and est.sigma_rad == pytest.approx(DEG)
+
+
+def test_that_a_frame_whose_pose_fits_its_tilt_poorly_weighs_less_than_a_sharp_one() -> None:
+    # A marker seen face-on (image centre) pins its tilt ~10x worse than one seen obliquely; the pose fit's
+    # own rotation sigma says which is which, scaled to the camera's real error.
+    params = TiltBiasParams(pose_sigma_scale=0.04, min_camera_sigma_rad=0.05 * DEG)
+    moved = {}
+    for name, pose_sigma in (("sharp", 1.3 * DEG), ("blurred", 3.8 * DEG), ("unknown", math.nan)):
+        est = TiltBiasEstimator(params)
+        est.add_attitude(1.0, 0.0, 0.0)
+        est.add_attitude(1.02, 0.0, 0.0)
+        assert est.add_camera(1.01, -1.0 * DEG, 0.0, pose_sigma)
+        moved[name] = est.bias_rad[0] / DEG
+        assert est.camera_sigma_rad(1.01, pose_sigma)[0] == pytest.approx(
+            params.camera_sigma_rad if math.isnan(pose_sigma) else 0.04 * pose_sigma
+        )
+    assert moved["sharp"] > moved["blurred"] > moved["unknown"] > 0.0  # the unknown one: 0.4 deg, the default
+    # The floor: a pose sigma of zero cannot make a frame the truth.
+    est = TiltBiasEstimator(params)
+    assert est.camera_sigma_rad(1.0, 0.0) == (params.min_camera_sigma_rad, params.min_camera_sigma_rad)
+
+
+def test_that_while_the_vehicle_rotates_the_capture_times_uncertainty_widens_that_axis_only() -> None:
+    params = TiltBiasParams(timing_sigma_s=0.02)
+    est = TiltBiasEstimator(params)
+    for k in range(11):  # rolling at 0.5 rad/s, pitch still
+        est.add_attitude(1.0 + 0.01 * k, 0.5 * 0.01 * k, 0.0)
+    roll_sigma, pitch_sigma = est.camera_sigma_rad(1.05)
+    assert pitch_sigma == pytest.approx(params.camera_sigma_rad)
+    assert roll_sigma == pytest.approx(math.hypot(params.camera_sigma_rad, 0.5 * 0.02))
+    # A frame 2.3 deg off in roll mid-turn (0.5 rad/s): without the timing term the gate (2.0 deg) refuses
+    # it; with it the gate is 3.0 deg on that axis, and the frame is weighed lightly.
+    for timing_s, used in ((0.0, False), (0.02, True)):
+        turning = TiltBiasEstimator(TiltBiasParams(timing_sigma_s=timing_s, history_s=5.0))
+        for k in range(211):
+            turning.add_attitude(k * 0.01, 0.0 if k < 200 else 0.5 * 0.01 * (k - 200), 0.0)
+        for k in range(40):
+            assert turning.add_camera(k * 0.05, 0.0, 0.0)
+        assert turning.add_camera(2.05, 0.025 - 2.3 * DEG, 0.0) is used
+        assert abs(turning.bias_rad[0]) < 0.5 * DEG

@@ -117,3 +117,41 @@ def test_that_random_garbage_images_never_raise() -> None:
         c.bad_frame + c.wrong_size + c.no_marker + c.unknown_id + c.at_border + c.pose_failed + c.cv_error
     )
     assert c.frames == 20 and rejects + c.fixes == 20
+
+
+def test_that_a_fixs_attitude_sigma_follows_how_well_its_marker_pins_the_tilt() -> None:
+    # configs/sitl.yaml's camera looks down on route A from (1, 1, 4): a marker under it is seen face-on and
+    # its tilt is poorly fixed (the two IPPE solutions close in); one near the image's edge, obliquely.
+    from pathlib import Path
+
+    from companion import frames
+
+    config = load_config(Path(__file__).resolve().parents[1] / "configs" / "sitl.yaml")
+    camera = SyntheticCamera.from_config(config)
+    pipeline = VisionPipeline.from_config(config)
+    rng = np.random.default_rng(7)
+    found: dict[str, list[tuple[float, float]]] = {"centre": [], "edge": []}
+    for k in range(60):
+        where = "centre" if k % 2 else "edge"
+        xy = (
+            rng.uniform(0.8, 1.2, 2)
+            if where == "centre"
+            else rng.choice([0.15, 1.85], 2) + rng.uniform(-0.1, 0.1, 2)
+        )
+        euler = np.array([rng.normal(0.0, 0.05), rng.normal(0.0, 0.05), rng.uniform(-0.2, 0.2)])
+        q = frames.quaternion_from_euler(euler)
+        fix = pipeline.process(camera.render(0.05 * k, np.array([*xy, 1.0]), q), q)
+        if fix is None or fix.attitude_wxyz is None:
+            continue
+        error = frames.euler_from_quaternion(fix.attitude_wxyz)[:2] - euler[:2]
+        found[where].append((float(np.max(np.abs(error))), fix.attitude_sigma_rad))
+    centre, edge = np.array(found["centre"]), np.array(found["edge"])
+    assert len(centre) >= 20 and len(edge) >= 20
+    assert np.all(np.isfinite(centre[:, 1])) and np.all(edge[:, 1] > 0.0)
+    # Face-on: larger sigma, larger error; the error stays a small fraction of the (uninflated) sigma.
+    assert np.median(centre[:, 1]) > 1.5 * np.median(edge[:, 1])
+    assert np.sqrt(np.mean(centre[:, 0] ** 2)) > 1.5 * np.sqrt(np.mean(edge[:, 0] ** 2))
+    assert (
+        float(np.percentile(np.concatenate([centre, edge])[:, 0] / np.concatenate([centre, edge])[:, 1], 95))
+        < 0.2
+    )
