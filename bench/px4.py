@@ -6,7 +6,9 @@
     SET_POSITION_TARGET_LOCAL_NED with position + velocity + acceleration sampled exactly from companion's
     planned route (companion.missions / companion.planning) at 50 Hz in OFFBOARD, while EKF2 is fed SIH's
     truth as external vision (ODOMETRY built from HIL_STATE_QUATERNION: position, velocity, attitude), with
-    GNSS, baro and magnetometer fusion off (``BASELINE_PX4_PARAMS``), so PX4 flies on vision-quality state.
+    GNSS, baro and magnetometer fusion off (``BASELINE_PX4_PARAMS``), so PX4 flies on vision-quality state;
+(c) by the daemon against the embedded ``sih-quad`` vehicle (``companion sim``, the same config): the
+    project's prediction of (a), whose RMS should be within 30 % of (a)'s.
 
 at V = 0.4 m/s (n = 0.3, ``configs/missions/route-a.yaml``) and V = 1.0 m/s (n = 0.5, ``route-a-fast.yaml``).
 Tracking error ``|p - p_ref|`` and cross-track error come from SIH's truth through the same metric code as
@@ -399,6 +401,25 @@ def fly_daemon(build: Px4Build, mission: Path) -> dict[str, Any]:
         return metrics
 
 
+def fly_embedded(build: Px4Build, mission: Path) -> dict[str, Any]:
+    """Fly ``mission`` with the daemon against the embedded ``sih-quad`` vehicle (same config, real time):
+    the project's prediction of the PX4 flight; return its metrics. ``build`` is not used."""
+    del build
+    with tempfile.TemporaryDirectory(prefix="bench-sihquad-") as tmp:
+        out = Path(tmp) / "m.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "companion.cli", "sim", "--config", str(ROOT / "configs" / "sitl.yaml"),
+             "--scenario", "sih-quad", "--mission", str(mission), "--json", str(out),
+             "--log", str(Path(tmp) / "logs"), "--set", "logging.level=warning"],
+            cwd=ROOT, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        if not out.exists():
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[0]
+            return {"completed": False, "outcome": last}
+        metrics: dict[str, Any] = json.loads(out.read_text())
+        return metrics
+
+
 def _summary(runs: list[dict[str, Any]], key: str) -> tuple[float, float, float]:
     """Return median, min and max of ``key`` over the completed runs (NaN when there are none)."""
     values = [float(r[key]) for r in runs if r.get("completed") and r.get(key) is not None]
@@ -408,7 +429,8 @@ def _summary(runs: list[dict[str, Any]], key: str) -> tuple[float, float, float]
 
 
 def run() -> dict[str, float]:
-    """Fly both controllers on both cases; print one table; return the figures (m, medians)."""
+    """Fly both controllers on both cases, and the embedded vehicle's prediction of the daemon's flight;
+    print one table with the ratios; return the figures (m, medians)."""
     try:
         build = Px4Build.locate(None)
     except CompanionError as exc:
@@ -418,6 +440,7 @@ def run() -> dict[str, float]:
     controllers = (
         ("companion (daemon, full_order)", "daemon", fly_daemon),
         ("PX4 position control", "px4", fly_px4_position),
+        ("companion on embedded sih-quad", "sihquad", fly_embedded),
     )
     results: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for label, mission in CASES:
@@ -466,5 +489,17 @@ def run() -> dict[str, float]:
             for i, r in enumerate(runs):
                 if not r.get("completed"):
                     print(f"  px4: {label} {key} run {i + 1} failed: {r.get('outcome')}", file=sys.stderr)
+    for label, _ in CASES:
+        tag = label[2:5]
+        daemon = figures.get(f"daemon_v{tag}_track_rms_m_median", math.nan)
+        px4 = figures.get(f"px4_v{tag}_track_rms_m_median", math.nan)
+        embedded = figures.get(f"sihquad_v{tag}_track_rms_m_median", math.nan)
+        figures[f"px4_over_daemon_v{tag}_rms_ratio"] = px4 / daemon
+        figures[f"embedded_over_px4_daemon_v{tag}_rms_ratio"] = embedded / daemon
+        lines.append(
+            f"{label:12s} tracking RMS: PX4 position control / daemon {px4 / daemon:.1f}x; "
+            f"embedded sih-quad / daemon on PX4 {embedded / daemon:.2f} (the prediction, issue bar 0.7-1.3)"
+        )
+    figures = {k: v for k, v in figures.items() if math.isfinite(v)}
     print("\n".join("  " + line for line in lines), file=sys.stderr)
     return figures
