@@ -417,6 +417,7 @@ def fly_embedded(build: Px4Build, mission: Path) -> dict[str, Any]:
             last = (proc.stderr.strip().splitlines() or ["(no output)"])[0]
             return {"completed": False, "outcome": last}
         metrics: dict[str, Any] = json.loads(out.read_text())
+        metrics.setdefault("outcome", "route complete" if metrics.get("completed") else "not completed")
         return metrics
 
 
