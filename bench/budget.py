@@ -2,10 +2,12 @@
 
 A Pi 4 core runs Python 4-6x slower than these machines (a Pi 3B ~13x). The daemon (``companion run``, a
 subprocess) is put in a cgroup with a CPU quota of 1.0, 0.5, 0.25 and 0.12 of one core (cgroup v1
-``cpu.cfs_quota_us`` / ``cpu.cfs_period_us`` = 1000 us, or cgroup v2 ``cpu.max``); the simulated vehicle and
-the camera process run outside it, as the autopilot and the camera do on a real vehicle. Per quota: did
-the route complete (or why not), tracking RMS / max from the truth, the loop's lateness p50 / p90, the age
-of the autopilot's attitude when the loop used it (p90), the daemon's CPU (% of one core over the flight).
+``cpu.cfs_quota_us`` / ``cpu.cfs_period_us`` = 1000 us, or cgroup v2 ``cpu.max``; the kernel refuses a quota
+under 1 ms, so a share under one core gets the shortest period that allows it: 2, 4 and 8.3 ms); the
+simulated vehicle and the camera process run outside it, as the autopilot and the camera do on a real
+vehicle. Per quota: did the route complete (or why not), tracking RMS / max from the truth, the loop's
+lateness p50 / p90, the age of the autopilot's attitude when the loop used it (p90), the daemon's CPU (% of
+one core over the flight).
 
 Opt-in (``python -m bench --only budget``): it flies for ~4 minutes; ``COMPANION_BUDGET_QUOTAS`` (comma
 separated) picks other quotas. Where no cgroup can be made (not root, no cpu controller) it says so and
@@ -40,6 +42,13 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "configs" / "missions" / "route-a.yaml"
 QUOTAS = (1.0, 0.5, 0.25, 0.12)
 PERIOD_US = 1000
+#: The kernel refuses a quota under 1 ms per period (EINVAL): a smaller share gets a longer period instead.
+MIN_QUOTA_US = 1000
+
+
+def period_us(quota: float) -> int:
+    """Return the cgroup period, us, for a share of one core: 1 ms, or longer so its quota is >= 1 ms."""
+    return max(PERIOD_US, math.ceil(MIN_QUOTA_US / quota))
 
 
 class CpuQuota:
@@ -47,18 +56,20 @@ class CpuQuota:
 
     def __init__(self, quota: float) -> None:
         self.quota = quota
+        self.period_us = period_us(quota)
+        quota_us = round(quota * self.period_us)
         name = f"companion-budget-{os.getpid()}-{int(quota * 1000)}"
         v1 = Path("/sys/fs/cgroup/cpu")
         v2 = Path("/sys/fs/cgroup")
         if (v1 / "cpu.cfs_quota_us").exists():
             self.path = v1 / name
             self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.cfs_period_us").write_text(str(PERIOD_US))
-            (self.path / "cpu.cfs_quota_us").write_text(str(round(quota * PERIOD_US)))
+            (self.path / "cpu.cfs_period_us").write_text(str(self.period_us))
+            (self.path / "cpu.cfs_quota_us").write_text(str(quota_us))
         elif (v2 / "cgroup.controllers").exists() and "cpu" in (v2 / "cgroup.controllers").read_text():
             self.path = v2 / name
             self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.max").write_text(f"{round(quota * PERIOD_US)} {PERIOD_US}")
+            (self.path / "cpu.max").write_text(f"{quota_us} {self.period_us}")
         else:
             raise OSError("no cgroup cpu controller (v1 /sys/fs/cgroup/cpu or v2 cpu.max)")
 
@@ -115,7 +126,12 @@ def fly_with_quota(quota: float | None, seed: int = 0, timeout_s: float = 120.0)
             if cg is not None:
                 cg.remove()
         flights = sorted((run_dir / "logs" / "flights").glob("*"))
-        figures: dict[str, Any] = {"quota": quota, "outcome": outcome, "daemon_cpu_percent": cpu_percent}
+        figures: dict[str, Any] = {
+            "quota": quota,
+            "period_us": period_us(quota) if quota is not None else None,
+            "outcome": outcome,
+            "daemon_cpu_percent": cpu_percent,
+        }
         if flights:
             metrics = make_report(flights[-1])
             table = read_table(flights[-1] / "flight.csv")
