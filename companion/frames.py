@@ -227,6 +227,8 @@ def euler_from_quaternion(q: npt.ArrayLike) -> FloatArray:
     if np.shape(q) == (4,):
         w, x, y, z = np.asarray(q, dtype=np.float64).tolist()
         n = math.sqrt(w * w + x * x + y * y + z * z)
+        if not n > 0.0:  # zero or NaN: no rotation, NaN angles as the stacked path gives
+            return np.full(3, math.nan)
         w, x, y, z = w / n, x / n, y / n, z / n
         return np.array(
             (
@@ -276,6 +278,8 @@ def quaternion_ned_to_enu(q_ned_frd: npt.ArrayLike) -> FloatArray:
         w, x, y, z = np.asarray(q_ned_frd, dtype=np.float64).tolist()
         qw, qx, qy, qz = -(w + z), -(x + y), y - x, z - w
         n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if not n > 0.0:
+            return np.full(4, math.nan)
         k = (-1.0 if qw < 0.0 else 1.0) / n
         return np.array((qw * k, qx * k, qy * k, qz * k))
     q_enu_ned = quaternion_conjugate(Q_NED_ENU)

@@ -150,3 +150,9 @@ def test_that_one_quaternion_converts_as_a_stack_of_them_does(q: np.ndarray) -> 
     one_as_list = frames.quaternion_ned_to_enu(list(q))
     assert np.allclose(one_as_list, frames.quaternion_ned_to_enu(stack)[1], atol=1e-12)
     assert np.allclose(frames.euler_from_quaternion(q), frames.euler_from_quaternion(stack)[0], atol=1e-12)
+
+
+def test_that_a_zero_or_nan_quaternion_gives_nan_not_an_exception() -> None:
+    for q in (np.zeros(4), np.array([np.nan, 0.0, 0.0, 1.0])):
+        assert np.all(np.isnan(frames.euler_from_quaternion(q)))
+        assert np.all(np.isnan(frames.quaternion_ned_to_enu(q)))
