@@ -106,7 +106,10 @@ estimator:                    # the EKF of eq. 10 (companion.estimation): camera
     enabled: false            # in the air: PX4 flies its own attitude estimate, which stands off the truth (SIH: ~1 deg); on in configs/sitl.yaml
     wander_sigma_deg: 1.0     # spread of that error per axis, deg (0-30] ...
     wander_correlation_s: 3.0 # ... and its 1/e time, s
-    camera_sigma_deg: 0.4     # noise of the marker pose's roll and pitch per frame, deg (0-30]
+    camera_sigma_deg: 0.4     # noise of the marker pose's roll and pitch per frame, deg (0-30], while pose_sigma_scale is 0
+    pose_sigma_scale: 0.0     # > 0: each frame's noise is this x the pose fit's rotation sigma (configs/sitl.yaml's images: 0.04); [0-10]
+    min_camera_sigma_deg: 0.05  # ... but never below this, deg (0-30]
+    timing_sigma_ms: 0.0      # capture-time uncertainty: adds the attitude rate x this to the noise, ms [0-500]
     gate_sigma: 4.0           # a measurement this many sigma off is refused (ten in a row that agree restart it)
     max_deg: 5.0              # a measured bias beyond this is refused outright (a wrong pose), deg (0-30]
   zero_velocity_sigma_m_s: 0.05  # zero-velocity update while PX4 reports the vehicle landed and we are not taking off, m/s; 0: off
