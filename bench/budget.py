@@ -20,7 +20,6 @@ import contextlib
 import json
 import math
 import os
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -35,53 +34,13 @@ from companion.config import to_builtins
 from companion.daemon.control_socket import request
 from companion.flightlog import read_events, read_table
 from companion.report import make_report
+from companion.sim.cpu_quota import CpuQuota, period_us
 from companion.sim.realtime import CameraProcess, VehicleProcess, free_udp_port, sim_config
 from companion.sim.scenarios import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "configs" / "missions" / "route-a.yaml"
 QUOTAS = (1.0, 0.5, 0.25, 0.12)
-PERIOD_US = 1000
-#: The kernel refuses a quota under 1 ms per period (EINVAL): a smaller share gets a longer period instead.
-MIN_QUOTA_US = 1000
-
-
-def period_us(quota: float) -> int:
-    """Return the cgroup period, us, for a share of one core: 1 ms, or longer so its quota is >= 1 ms."""
-    return max(PERIOD_US, math.ceil(MIN_QUOTA_US / quota))
-
-
-class CpuQuota:
-    """A cgroup holding the processes started through :meth:`wrap`, limited to ``quota`` of one core."""
-
-    def __init__(self, quota: float) -> None:
-        self.quota = quota
-        self.period_us = period_us(quota)
-        quota_us = round(quota * self.period_us)
-        name = f"companion-budget-{os.getpid()}-{int(quota * 1000)}"
-        v1 = Path("/sys/fs/cgroup/cpu")
-        v2 = Path("/sys/fs/cgroup")
-        if (v1 / "cpu.cfs_quota_us").exists():
-            self.path = v1 / name
-            self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.cfs_period_us").write_text(str(self.period_us))
-            (self.path / "cpu.cfs_quota_us").write_text(str(quota_us))
-        elif (v2 / "cgroup.controllers").exists() and "cpu" in (v2 / "cgroup.controllers").read_text():
-            self.path = v2 / name
-            self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.max").write_text(f"{quota_us} {self.period_us}")
-        else:
-            raise OSError("no cgroup cpu controller (v1 /sys/fs/cgroup/cpu or v2 cpu.max)")
-
-    def wrap(self, argv: list[str]) -> list[str]:
-        """Return a command line that joins the cgroup, then runs ``argv`` (its imports are limited too)."""
-        procs = self.path / "cgroup.procs"
-        return ["sh", "-c", f"echo $$ > {shlex.quote(str(procs))} && exec {shlex.join(argv)}"]
-
-    def remove(self) -> None:
-        """Remove the cgroup (its processes must have exited)."""
-        with contextlib.suppress(OSError):
-            self.path.rmdir()
 
 
 def _cpu_s(pid: int) -> float:
@@ -105,7 +64,7 @@ def fly_with_quota(quota: float | None, seed: int = 0, timeout_s: float = 120.0)
         camera.start(run_dir / "camera-sim.log")
         vehicle = VehicleProcess("paper-fig4", vehicle_port, companion_port, cam_truth, seed=seed)
         vehicle.start(run_dir / "vehicle-sim.log")
-        cg = CpuQuota(quota) if quota is not None else None
+        cg = CpuQuota(quota, name="companion-budget") if quota is not None else None
         argv = [sys.executable, "-m", "companion.cli", "run", "--config", str(config_path)]
         with (run_dir / "daemon.log").open("wb") as log:
             daemon = subprocess.Popen(

@@ -52,6 +52,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--law", choices=["full_order", "paper"], help="control law (default: from the config)")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic camera's noise")
     p.add_argument(
+        "--daemon-cpu-quota",
+        type=float,
+        metavar="CORES",
+        help="once PX4 and the camera process run, limit this process (the daemon) to CORES of one core "
+        "with a cgroup CPU quota, a slower board's stand-in (root; e.g. 0.25)",
+    )
+    p.add_argument(
         "--px4-param",
         dest="px4_params",
         action="append",
@@ -97,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         speed_factor=args.speed_factor,
         px4_params=params,
         progress=progress,
+        daemon_cpu_quota=args.daemon_cpu_quota,
     )
     if progress is not None:
         print()
@@ -107,7 +115,11 @@ def run(args: argparse.Namespace) -> int:
     if m:
         rate = m.get("daemon_clock_rate")
         rate_text = "n/a (daemon.clock: local)" if rate is None else f"{float(rate):.3f}"
-        print(f"  PX4          speed factor {args.speed_factor:g}; daemon's vehicle clock rate {rate_text}")
+        quota = f"; daemon in a CPU quota of {args.daemon_cpu_quota:g} core" if args.daemon_cpu_quota else ""
+        print(
+            f"  PX4          speed factor {args.speed_factor:g}; "
+            f"daemon's vehicle clock rate {rate_text}{quota}"
+        )
         print(f"               ULog {m.get('px4_ulog')}, console {m.get('px4_console')}")
     if args.json and m:
         args.json.write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")

@@ -42,6 +42,7 @@ from companion.daemon.app import Daemon
 from companion.errors import CompanionError, ConfigError
 from companion.link.transport import parse_connection
 from companion.missions import load_and_plan
+from companion.sim.cpu_quota import CpuQuota
 from companion.sim.realtime import CameraProcess
 from companion.sim.session import Progress, SimResult, fly, write_report
 
@@ -399,10 +400,17 @@ def run_px4_sitl(
     px4_params: Mapping[str, str] | None = None,
     ready_timeout_s: float = 60.0,
     progress: Progress | None = None,
+    daemon_cpu_quota: float | None = None,
 ) -> SimResult:
-    """Fly a mission with the real daemon against PX4 SITL (SIH); return the outcome and the figures."""
+    """Fly a mission with the real daemon against PX4 SITL (SIH); return the outcome and the figures.
+
+    ``daemon_cpu_quota``: once PX4 and the camera process run, this process (the daemon and its harness)
+    moves into a cgroup limited to that share of one core (:mod:`companion.sim.cpu_quota`; root only).
+    """
     if not speed_factor > 0.0:
         raise ConfigError(f"--speed-factor: must be > 0, got {speed_factor}")
+    if daemon_cpu_quota is not None and not 0.0 < daemon_cpu_quota <= 64.0:
+        raise ConfigError(f"--daemon-cpu-quota: must be a share of a core in (0, 64], got {daemon_cpu_quota}")
     mission_path = mission or ROOT / "configs" / "missions" / "route-a.yaml"
     load_and_plan(mission_path)  # refuse a bad mission before starting anything
     wall0 = time.monotonic()
@@ -431,10 +439,18 @@ def run_px4_sitl(
             CAMERA_TRUTH_RATE_HZ,
         )
         px4.start(console)
+        quota: CpuQuota | None = None
         try:
             ready_s = px4.wait_ready(ready_timeout_s)
             camera.start(run_dir / "camera-sim.log")
             wait_for_socket(Path(config.camera.socket), camera, run_dir / "camera-sim.log", ready_timeout_s)
+            if daemon_cpu_quota is not None:
+                # Only now: PX4 and the camera process, children started before, stay outside the quota.
+                try:
+                    quota = CpuQuota(daemon_cpu_quota, name="companion-sitl")
+                    quota.join(os.getpid())
+                except OSError as exc:
+                    raise CompanionError(f"--daemon-cpu-quota: cannot make or join a cgroup ({exc})") from exc
             daemon = Daemon(config, scenario=mission_path.stem)
             flight = fly(
                 daemon,
@@ -445,6 +461,9 @@ def run_px4_sitl(
                 progress=progress,
             )
         finally:
+            if quota is not None:
+                quota.leave(os.getpid())
+                quota.remove()
             camera_cpu_s, px4_cpu_s = process_cpu_s(camera.proc), process_cpu_s(px4.proc)
             camera.stop()
             px4_code = px4.stop()
@@ -455,6 +474,7 @@ def run_px4_sitl(
             "vehicle": "px4-sitl-sih",
             "px4_build": str(build.root),
             "px4_sim_speed_factor": speed_factor,
+            "daemon_cpu_quota": daemon_cpu_quota,
             "px4_ready_s": ready_s,
             "px4_exit_code": px4_code,
             "daemon_clock_rate": clock_rate,
