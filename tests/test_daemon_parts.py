@@ -343,7 +343,10 @@ def test_that_a_starved_loop_is_named_as_such_but_one_host_stall_is_not() -> Non
     assert run([(0.008, 0)] * 156 + [(0.008, 1)] * 44) == ""
     assert run([(0.035, 0)] * 200).startswith("CPU starvation: 0 of 200 ticks skipped, lateness p90 35.0 ms")
     assert run([(0.001, 1)] * 200) == ""  # the law at 50 Hz: flown (two flights had landed on it)
-    assert run([(0.001, 4)] * 200).startswith("CPU starvation: 800 of 1000 ticks skipped")
+    assert run([(0.001, 4)] * 200).startswith("CPU starvation: 160 of 200 ticks skipped")
+    # Judged over the last ~2 s of ticks due, not of ticks run: a calm ground phase 5-10 s back, then a
+    # loop running one tick in five (a daemon at 0.12 of a core on real PX4) is starved now.
+    assert run([(0.001, 0)] * 150 + [(0.001, 4)] * 50).startswith("CPU starvation: 160 of 200 ticks skipped")
     assert run([(0.035, 0)] * 100) == ""  # not judged before ~2 s of ticks
 
 
@@ -361,7 +364,7 @@ def test_that_a_loop_short_of_cpu_is_noted_but_a_busy_one_is_not() -> None:
     assert run([(0, 0.006)] * 160 + [(0, 0.023)] * 40) == (
         "daemon short of CPU: 0 of 200 ticks skipped, tick work p90 23.0 ms"
     )
-    assert run([(0, 0.002)] * 170 + [(1, 0.002)] * 30).startswith("daemon short of CPU: 30 of 230 ticks")
+    assert run([(0, 0.002)] * 170 + [(1, 0.002)] * 30).startswith("daemon short of CPU: 30 of 200 ticks")
     assert run([(0, 0.023)] * 100) == ""  # not judged before ~2 s of ticks
 
 

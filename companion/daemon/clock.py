@@ -129,6 +129,10 @@ class Wakeup:
             self._fut = None
 
 
+#: The starvation and shortage verdicts judge this many of the most recent ticks due (~2 s at 100 Hz).
+WINDOW_DUE_TICKS = 200
+
+
 class LoopStats:
     """Rolling statistics of a periodic loop: lateness percentiles, late and skipped ticks."""
 
@@ -136,7 +140,7 @@ class LoopStats:
         self._lateness: deque[float] = deque(maxlen=window)
         self._work: deque[float] = deque(maxlen=window)
         #: (ticks run, ticks skipped) of the most recent ticks, for the starvation verdict.
-        self._recent: deque[int] = deque(maxlen=200)
+        self._recent: deque[int] = deque(maxlen=WINDOW_DUE_TICKS)
         self.late_threshold_s = late_threshold_s
         self.ticks = 0
         self.late = 0
@@ -156,15 +160,25 @@ class LoopStats:
             self.late += 1
 
     def _recent_window(self, values: deque[float]) -> tuple[int, int, float] | None:
-        """Return (ticks skipped, ticks due, p90 of ``values`` over the ticks run) of the most recent ~2 s,
-        or None before that much has run."""
+        """Return (ticks skipped, ticks due, p90 of ``values`` over the ticks run) of the most recent ~2 s
+        (200 ticks due), or None before that much has run.
+
+        The window counts ticks *due*, not ticks run: a loop running one tick in five judged over its last
+        200 ticks run looked 10 s back, into the calmer ground phase, and a daemon at 0.12 of a core on real
+        PX4 landed on "no camera fix" with neither starvation nor shortage named.
+        """
         recent = self._recent
-        if len(recent) < recent.maxlen:  # type: ignore[operator]
+        if sum(recent) + len(recent) < WINDOW_DUE_TICKS:
             return None
-        skipped = sum(recent)
-        window = sorted(list(values)[-len(recent) :])
+        run = skipped = 0
+        for s in reversed(recent):
+            run += 1
+            skipped += s
+            if run + skipped >= WINDOW_DUE_TICKS:
+                break
+        window = sorted(list(values)[-run:])
         p90 = window[int(0.9 * (len(window) - 1))] if window else 0.0
-        return skipped, skipped + len(recent), p90
+        return skipped, skipped + run, p90
 
     def starvation(self, max_skipped_fraction: float = 0.75, max_late_p90_s: float = 0.03) -> str:
         """Return why the loop is starved of CPU over its most recent ~2 s ("" when it is not): too many
