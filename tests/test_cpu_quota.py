@@ -34,7 +34,10 @@ def test_that_a_process_moved_into_the_quota_is_held_to_it_and_can_leave() -> No
         pytest.skip(f"no cgroup CPU quota can be made here ({exc})")
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        quota.join(spinner.pid)
+        try:
+            quota.join(spinner.pid)
+        except OSError as exc:  # a container may let us make a cgroup but not move a process into it
+            pytest.skip(f"cannot move a process into a cgroup here ({exc})")
         assert str(spinner.pid) in (quota.path / "cgroup.procs").read_text().split()
         time.sleep(0.2)
         cpu0, t0 = _cpu_s(spinner.pid), time.monotonic()
