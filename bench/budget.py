@@ -61,10 +61,11 @@ def fly_with_quota(quota: float | None, seed: int = 0, timeout_s: float = 120.0)
         config_path = run_dir / "companion.yaml"
         config_path.write_text(yaml.safe_dump(to_builtins(config)))
         camera = CameraProcess(config_path, [], run_dir / "camera.sock", cam_truth, truth_port)
+        # The quota first: a cgroup the kernel refuses must not leave the vehicle and camera running.
+        cg = CpuQuota(quota, name="companion-budget") if quota is not None else None
         camera.start(run_dir / "camera-sim.log")
         vehicle = VehicleProcess("paper-fig4", vehicle_port, companion_port, cam_truth, seed=seed)
         vehicle.start(run_dir / "vehicle-sim.log")
-        cg = CpuQuota(quota, name="companion-budget") if quota is not None else None
         argv = [sys.executable, "-m", "companion.cli", "run", "--config", str(config_path)]
         with (run_dir / "daemon.log").open("wb") as log:
             daemon = subprocess.Popen(

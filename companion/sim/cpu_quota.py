@@ -41,18 +41,21 @@ class CpuQuota:
         quota_us = round(quota * self.period_us)
         leaf = f"{name}-{os.getpid()}-{int(quota * 1000)}"
         if (_V1 / "cpu.cfs_quota_us").exists():
-            self.path = _V1 / leaf
             self._root = _V1
-            self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.cfs_period_us").write_text(str(self.period_us))
-            (self.path / "cpu.cfs_quota_us").write_text(str(quota_us))
+            limits = {"cpu.cfs_period_us": str(self.period_us), "cpu.cfs_quota_us": str(quota_us)}
         elif (_V2 / "cgroup.controllers").exists() and "cpu" in (_V2 / "cgroup.controllers").read_text():
-            self.path = _V2 / leaf
             self._root = _V2
-            self.path.mkdir(exist_ok=True)
-            (self.path / "cpu.max").write_text(f"{quota_us} {self.period_us}")
+            limits = {"cpu.max": f"{quota_us} {self.period_us}"}
         else:
             raise OSError("no cgroup cpu controller (v1 /sys/fs/cgroup/cpu or v2 cpu.max)")
+        self.path = self._root / leaf
+        self.path.mkdir(exist_ok=True)
+        try:
+            for knob, value in limits.items():
+                (self.path / knob).write_text(value)
+        except OSError:
+            self.remove()  # a limit the kernel refused leaves no empty cgroup behind
+            raise
 
     def wrap(self, argv: list[str]) -> list[str]:
         """Return a command line that joins the cgroup, then runs ``argv`` (its imports are limited too)."""
