@@ -239,13 +239,12 @@ def ground_truth_from_hil(msg: MavlinkMessage, t_s: float, origin: GeodeticOrigi
     q_ned = [float(c) for c in msg.attitude_quaternion]
     if not all(map(math.isfinite, q_ned)) or math.fsum(c * c for c in q_ned) < 1e-12:
         q_ned = [1.0, 0.0, 0.0, 0.0]
-    # NED/FRD -> ENU/FLU by hand (frames' axis maps, written out): this runs at the truth's rate, 100 Hz.
     return GroundTruth(
         t_s=t_s,
-        position_m=np.array((east, north, alt - origin.altitude_m)),
-        velocity_m_s=np.array((msg.vy / 100.0, msg.vx / 100.0, -msg.vz / 100.0)),
+        position_m=frames.ned_to_enu((north, east, origin.altitude_m - alt)),
+        velocity_m_s=frames.ned_to_enu((msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0)),
         attitude_wxyz=frames.quaternion_ned_to_enu(q_ned),
-        body_rates_rad_s=np.array((float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed))),
+        body_rates_rad_s=frames.frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed)),
         latitude_deg=lat,
         longitude_deg=lon,
         altitude_m=alt,
