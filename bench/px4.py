@@ -384,32 +384,12 @@ def fly_px4_position(
     return metrics
 
 
-def fly_daemon(build: Px4Build, mission: Path) -> dict[str, Any]:
-    """Fly ``mission`` with the daemon through ``companion sitl``; return its metrics (its --json)."""
-    with tempfile.TemporaryDirectory(prefix="bench-sitl-") as tmp:
+def _fly_cli(args: list[str], prefix: str) -> dict[str, Any]:
+    """Run ``companion ARGS --json F --log DIR`` in a scratch folder; return its figures, or why none."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         out = Path(tmp) / "m.json"
         proc = subprocess.run(
-            [sys.executable, "-m", "companion.cli", "sitl", "--px4", str(build.root),
-             "--mission", str(mission), "--json", str(out), "--log", str(Path(tmp) / "logs"),
-             "--set", "logging.level=warning"],
-            cwd=ROOT, capture_output=True, text=True, timeout=600,
-        )  # fmt: skip
-        if not out.exists():
-            last = (proc.stderr.strip().splitlines() or ["(no output)"])[0]
-            return {"completed": False, "outcome": last}
-        metrics: dict[str, Any] = json.loads(out.read_text())
-        return metrics
-
-
-def fly_embedded(build: Px4Build, mission: Path) -> dict[str, Any]:
-    """Fly ``mission`` with the daemon against the embedded ``sih-quad`` vehicle (same config, real time):
-    the project's prediction of the PX4 flight; return its metrics. ``build`` is not used."""
-    del build
-    with tempfile.TemporaryDirectory(prefix="bench-sihquad-") as tmp:
-        out = Path(tmp) / "m.json"
-        proc = subprocess.run(
-            [sys.executable, "-m", "companion.cli", "sim", "--config", str(ROOT / "configs" / "sitl.yaml"),
-             "--scenario", "sih-quad", "--mission", str(mission), "--json", str(out),
+            [sys.executable, "-m", "companion.cli", *args, "--json", str(out),
              "--log", str(Path(tmp) / "logs"), "--set", "logging.level=warning"],
             cwd=ROOT, capture_output=True, text=True, timeout=600,
         )  # fmt: skip
@@ -419,6 +399,21 @@ def fly_embedded(build: Px4Build, mission: Path) -> dict[str, Any]:
         metrics: dict[str, Any] = json.loads(out.read_text())
         metrics.setdefault("outcome", "route complete" if metrics.get("completed") else "not completed")
         return metrics
+
+
+def fly_daemon(build: Px4Build, mission: Path) -> dict[str, Any]:
+    """Fly ``mission`` with the daemon through ``companion sitl``; return its metrics (its --json)."""
+    return _fly_cli(["sitl", "--px4", str(build.root), "--mission", str(mission)], "bench-sitl-")
+
+
+def fly_embedded(build: Px4Build, mission: Path) -> dict[str, Any]:
+    """Fly ``mission`` with the daemon against the embedded ``sih-quad`` vehicle (same config, real time):
+    the project's prediction of the PX4 flight; return its metrics. ``build`` is not used."""
+    del build
+    config = str(ROOT / "configs" / "sitl.yaml")
+    return _fly_cli(
+        ["sim", "--config", config, "--scenario", "sih-quad", "--mission", str(mission)], "bench-sihquad-"
+    )
 
 
 def _summary(runs: list[dict[str, Any]], key: str) -> tuple[float, float, float]:
