@@ -180,18 +180,27 @@ class LoopStats:
         p90 = window[int(0.9 * (len(window) - 1))] if window else 0.0
         return skipped, skipped + run, p90
 
+    def _over(
+        self, values: deque[float], skipped_fraction: float, p90_s: float
+    ) -> tuple[int, int, float] | None:
+        """Return the recent window (skipped, due, p90 of ``values``) when more than ``skipped_fraction`` of
+        its ticks were skipped or the p90 exceeds ``p90_s``; None when neither (or not yet judged)."""
+        window = self._recent_window(values)
+        if window is None:
+            return None
+        skipped, due, p90 = window
+        return window if skipped / due > skipped_fraction or p90 > p90_s else None
+
     def starvation(self, max_skipped_fraction: float = 0.75, max_late_p90_s: float = 0.03) -> str:
         """Return why the loop is starved of CPU over its most recent ~2 s ("" when it is not): too many
         ticks skipped, or most ticks running late. A host stall of 0.1 s alone does neither, nor does a busy
         machine where the law still runs at 80 Hz with ticks 8 ms late (flown fine; CI saw it and landed
         when the bounds were 25 % and 8 ms)."""
-        window = self._recent_window(self._lateness)
-        if window is None:
+        over = self._over(self._lateness, max_skipped_fraction, max_late_p90_s)
+        if over is None:
             return ""
-        skipped, due, p90 = window
-        if skipped / due > max_skipped_fraction or p90 > max_late_p90_s:
-            return f"CPU starvation: {skipped} of {due} ticks skipped, lateness p90 {p90 * 1000:.1f} ms"
-        return ""
+        skipped, due, p90 = over
+        return f"CPU starvation: {skipped} of {due} ticks skipped, lateness p90 {p90 * 1000:.1f} ms"
 
     def shortage(self, skipped_fraction: float = 0.1, work_p90_s: float = 0.01) -> str:
         """Return how the loop is short of CPU over its most recent ~2 s, short of starvation ("" when it
@@ -200,13 +209,11 @@ class LoopStats:
         period) at p90. Flown on, but a failsafe that follows says so: on real PX4 a daemon with tick work
         p90 23 ms landed on "autopilot attitude stale", which its own backlog had made (flights that
         completed the day before: p90 7 ms over the flight, 9-12 ms in their worst 2 s)."""
-        window = self._recent_window(self._work)
-        if window is None:
+        over = self._over(self._work, skipped_fraction, work_p90_s)
+        if over is None:
             return ""
-        skipped, due, p90 = window
-        if skipped / due > skipped_fraction or p90 > work_p90_s:
-            return f"daemon short of CPU: {skipped} of {due} ticks skipped, tick work p90 {p90 * 1000:.1f} ms"
-        return ""
+        skipped, due, p90 = over
+        return f"daemon short of CPU: {skipped} of {due} ticks skipped, tick work p90 {p90 * 1000:.1f} ms"
 
     def record_work(self, seconds: float) -> None:
         """Count the time one tick's work took."""
